@@ -1,0 +1,1 @@
+"""The ``a2pr`` command line."""
