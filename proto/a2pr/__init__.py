@@ -1,0 +1,1 @@
+"""a2pr's protobuf packages."""
