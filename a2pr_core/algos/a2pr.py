@@ -1,0 +1,127 @@
+"""A2PR: Adaptive Advantage-Guided Policy Regularization (Liu et al., ICML 2024).
+
+The order of one step follows the authors' code (ALGORITHM.md section 2): critics, V, the
+advantage-guided VAE (EPBL), and every ``policy_freq`` steps the actor (AAPC) and the targets.
+The advantages of the VAE and actor steps use V(s) as it was *before* this step's V update, as
+the official code does (its ``value`` tensor is computed before ``value_optimizer.step()``).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from a2pr_core import losses
+from a2pr_core.algos.base import Metrics, optimizer_step, seeded_init
+from a2pr_core.algos.td3 import TD3Family
+from a2pr_core.config import A2PRConfig
+from a2pr_core.data.dataset import Batch
+from a2pr_core.nets import ARCHS, VAE, ValueNet
+
+
+class A2PR(TD3Family):
+    """A2PR on TD3; the objective and every switch are documented on ``A2PRConfig``."""
+
+    name = "a2pr"
+    config: A2PRConfig
+
+    def __init__(self, config: A2PRConfig, obs_dim: int, act_dim: int, max_action: float, device: torch.device, seed: int) -> None:
+        super().__init__(config, obs_dim, act_dim, max_action, device, seed)
+        arch = ARCHS[config.arch]
+
+        def build() -> dict[str, torch.nn.Module]:
+            nets = self._td3_networks(arch)
+            nets["value"] = ValueNet(obs_dim, arch.value)
+            if config.use_epbl:
+                nets["vae"] = VAE(obs_dim, act_dim, arch.vae, max_action)
+            return nets
+
+        lrs = {"actor": config.actor_lr, "critic": config.critic_lr, "value": config.value_lr}
+        if config.use_epbl:
+            lrs["vae"] = config.vae_lr
+        self._install(seeded_init(seed, build), lrs)
+
+    def _latent_noise(self, batch_size: int) -> torch.Tensor:
+        return self.randn((batch_size, 2 * self.act_dim))
+
+    def update(self, batch: Batch) -> Metrics:
+        cfg = self.config
+        self.total_it += 1
+        s, a = batch.observations, batch.actions
+        y, next_action, metrics = self.critic_step(batch)
+
+        # 2. Value.
+        v = self.networks["value"](s)
+        with torch.no_grad():
+            if cfg.variant == "official":
+                nq1, nq2 = self.critic(batch.next_observations, next_action)
+                y_v = losses.a2pr_value_target(batch.rewards, batch.dones, cfg.gamma, torch.minimum(nq1, nq2), y)
+            else:
+                q1, q2 = self.critic(s, a)
+                y_v = torch.minimum(q1, q2)
+        value_loss = F.mse_loss(v, y_v)
+        optimizer_step(self.optimizers["value"], self.params("value"), value_loss)
+        v_old = v.detach()
+        metrics["value_loss"] = value_loss.detach()
+
+        with torch.no_grad():
+            adv_data = self.critic.q1_value(s, a) - v_old
+        metrics["positive_adv_frac"] = (adv_data > cfg.advantage_threshold).float().mean()
+
+        # 3. EPBL: the advantage-weighted VAE.
+        if cfg.use_epbl:
+            vae = self.networks["vae"]
+            f = losses.vae_sample_weights(adv_data, cfg.w1, cfg.advantage_threshold, cfg.advantage_weighted_vae)
+            recon, mean, std = vae(s, a, self._latent_noise(len(s)))
+            vae_loss, recon_term, kl = losses.vae_loss(recon, a, mean, std, f)
+            optimizer_step(self.optimizers["vae"], self.params("vae"), vae_loss)
+            metrics.update(vae_loss=vae_loss.detach(), vae_recon_loss=recon_term.detach(), vae_kl=kl.detach())
+
+        # 4. AAPC: the actor, every policy_freq steps.
+        if self.total_it % cfg.policy_freq == 0:
+            metrics.update(self._actor_step(s, a, v_old, adv_data))
+            self.soft_update_targets()
+        return metrics
+
+    def _actor_step(self, s: torch.Tensor, a: torch.Tensor, v_old: torch.Tensor, adv_data: torch.Tensor) -> Metrics:
+        cfg = self.config
+        pi = self.actor(s)
+        q_pi = self.critic.q1_value(s, pi)
+        lmbda = losses.q_normalizer(cfg.alpha, q_pi)
+        if not cfg.use_epbl:
+            # Without EPBL the only candidate is the dataset action.
+            chose_vae = torch.zeros_like(adv_data, dtype=torch.bool)
+            if cfg.variant == "official":
+                weight = cfg.w2 * (adv_data > cfg.advantage_threshold).to(a.dtype) if cfg.use_aapc \
+                    else torch.full_like(adv_data, cfg.w2)
+                target = a
+            else:
+                target = torch.where(adv_data >= cfg.advantage_threshold, a, pi.detach()) if cfg.use_aapc else a
+                weight = torch.full_like(adv_data, cfg.w2)
+        elif cfg.variant == "official":
+            # The policy's action through encoder and decoder, not detached (official code).
+            a_vae, _, _ = self.networks["vae"](s, pi, self._latent_noise(len(s)))
+            with torch.no_grad():
+                adv_vae = self.critic.q1_value(s, a_vae) - v_old
+            target, weight, chose_vae = losses.official_constraint(
+                a_vae, a, adv_vae, adv_data, cfg.w2, cfg.advantage_threshold, cfg.use_aapc
+            )
+        else:
+            with torch.no_grad():
+                z = self._latent_noise(len(s)).clamp(-0.5, 0.5)
+                a_hat = self.networks["vae"].decode(s, z)
+                adv_hat = self.critic.q1_value(s, a_hat) - v_old
+            target, chose_vae = losses.paper_constraint(
+                a_hat, a, adv_hat, adv_data, pi.detach(), cfg.advantage_threshold, cfg.use_aapc
+            )
+            weight = torch.full_like(adv_data, cfg.w2)
+        actor_loss, constraint = losses.regularized_actor_loss(lmbda, q_pi, pi, target, weight)
+        optimizer_step(self.optimizers["actor"], self.params("actor"), actor_loss)
+        return {
+            "actor_loss": actor_loss.detach(),
+            "bc_loss": constraint.detach(),
+            "lmbda": lmbda,
+            "q_pi_mean": q_pi.detach().mean(),
+            "vae_choice_frac": chose_vae.float().mean(),
+            "constraint_weight_mean": weight.detach().mean(),
+        }

@@ -1,0 +1,313 @@
+"""Frozen, validated configuration for algorithms and training runs.
+
+Every config is a frozen dataclass whose fields carry their documentation and constraints in
+``metadata``; ``__post_init__`` validates types and ranges so that a bad value fails at parse
+time with a message naming the field, the value and what was expected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Union
+
+from a2pr_core.envs.tasks import parse_task
+from a2pr_core.presets import a2pr_preset
+
+
+class ConfigError(ValueError):
+    """A configuration value is wrong. The message names the field, the value and what is accepted."""
+
+    def __init__(self, field_name: str, message: str) -> None:
+        super().__init__(f"{field_name}: {message}")
+        self.field = field_name
+
+
+def _f(default: Any, doc: str, **constraints: Any) -> Any:
+    """A dataclass field with its documentation and constraints (positive, min, max, choices...)."""
+    meta = {"doc": doc, **constraints}
+    if isinstance(default, (list, dict, set)):
+        return field(default_factory=lambda: type(default)(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def _check_type(name: str, value: Any, annotation: Any) -> Any:
+    """Check ``value`` against a (simple) annotation and return it, coerced where lossless."""
+    origin = typing.get_origin(annotation)
+    if annotation is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(name, f"expected a number, got {value!r} ({type(value).__name__})")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(name, f"expected a finite number, got {value!r}")
+        return value
+    if annotation is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                return int(value)
+            raise ConfigError(name, f"expected an integer, got {value!r} ({type(value).__name__})")
+        return value
+    if annotation is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(name, f"expected true or false, got {value!r} ({type(value).__name__})")
+        return value
+    if annotation is str:
+        if not isinstance(value, str):
+            raise ConfigError(name, f"expected a string, got {value!r} ({type(value).__name__})")
+        return value
+    if origin is tuple:
+        (item_type, _ellipsis) = typing.get_args(annotation)
+        if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)):
+            raise ConfigError(name, f"expected a list, got {value!r}")
+        return tuple(_check_type(f"{name}[{i}]", v, item_type) for i, v in enumerate(value))
+    if origin is Union:
+        args = typing.get_args(annotation)
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _check_type(name, value, inner[0])
+    if origin in (dict, Mapping) or annotation in (dict, Mapping):
+        if not isinstance(value, Mapping):
+            raise ConfigError(name, f"expected a mapping, got {value!r}")
+        return dict(value)
+    return value
+
+
+def _check_constraints(name: str, value: Any, meta: Mapping[str, Any]) -> None:
+    values = value if isinstance(value, tuple) else (value,)
+    for v in values:
+        if v is None:
+            continue
+        if "choices" in meta and v not in meta["choices"]:
+            raise ConfigError(name, f"expected one of {list(meta['choices'])}, got {v!r}")
+        if meta.get("positive") and not v > 0:
+            raise ConfigError(name, f"expected a value > 0, got {v!r}")
+        if "min" in meta and v < meta["min"]:
+            raise ConfigError(name, f"expected a value >= {meta['min']}, got {v!r}")
+        if "max" in meta and v > meta["max"]:
+            raise ConfigError(name, f"expected a value <= {meta['max']}, got {v!r}")
+        if "pattern" in meta and not re.fullmatch(meta["pattern"], v):
+            raise ConfigError(name, f"expected {meta['pattern_doc']}, got {v!r}")
+
+
+class _Validated:
+    """Mixin: type- and range-check every field of a frozen dataclass after construction."""
+
+    def __post_init__(self) -> None:
+        hints = typing.get_type_hints(type(self))
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            value = _check_type(f.name, getattr(self, f.name), hints[f.name])
+            _check_constraints(f.name, value, f.metadata)
+            object.__setattr__(self, f.name, value)
+        self._validate_relations()
+
+    def _validate_relations(self) -> None:
+        """Constraints between fields; subclasses override."""
+
+    @classmethod
+    def field_names(cls) -> list[str]:
+        return [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> Any:
+        unknown = sorted(set(values) - set(cls.field_names()))
+        if unknown:
+            raise ConfigError(
+                unknown[0], f"unknown field for {cls.__name__}; accepted fields: {cls.field_names()}"
+            )
+        return cls(**values)
+
+
+# --------------------------------------------------------------------------------------------
+# Algorithms
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class A2PRConfig(_Validated):
+    """A2PR on TD3 (Liu et al., "Adaptive Advantage-Guided Policy Regularization for Offline RL",
+    ICML 2024; ALGORITHM.md section 2).
+
+    Each step: TD3 twin-critic update with policy smoothing; V regression onto
+    ``min(r + gamma (1-d) min_i Q_i(s', a'), y)`` (official) or ``min_i Q_i(s, a)`` (paper);
+    the advantage-guided VAE (EPBL) ``L = mean(w1 1(A(s,a) > eps_A) (recon - a)^2) + 0.5 KL``;
+    every ``policy_freq`` steps the actor (AAPC)
+    ``L_pi = -lambda mean(Q1(s, pi)) + mean(weight (pi - a_tilde)^2)``, ``lambda = alpha / mean|Q1(s, pi)|``,
+    where ``a_tilde`` is the higher-advantage of the dataset action and the VAE's action.
+    """
+
+    name: ClassVar[str] = "a2pr"
+
+    variant: str = _f("official", "official: the authors' code (default; produced the paper's tables); "
+                      "paper: the paper's equations.", choices=("official", "paper"))
+    arch: str = _f("official", "official: actor 3x256, Q and V 4x256, VAE 750-750; "
+                   "paper: actor 2x256, Q and V 3x256, VAE 750-750.", choices=("official", "paper"))
+    gamma: float = _f(0.99, "Discount factor.", min=0.0, max=1.0)
+    tau: float = _f(0.005, "Soft target update rate.", positive=True, max=1.0)
+    actor_lr: float = _f(3e-4, "Actor learning rate (Adam).", positive=True)
+    critic_lr: float = _f(3e-4, "Twin critics' learning rate (Adam).", positive=True)
+    value_lr: float = _f(3e-4, "Value network's learning rate (Adam).", positive=True)
+    vae_lr: float = _f(1e-3, "VAE learning rate (Adam).", positive=True)
+    batch_size: int = _f(256, "Transitions per gradient step.", positive=True)
+    policy_noise: float = _f(0.2, "Std of the target policy smoothing noise (times max_action).", min=0.0)
+    noise_clip: float = _f(0.5, "Clip of the smoothing noise (times max_action).", min=0.0)
+    policy_freq: int = _f(2, "Actor and target updates every this many critic updates.", positive=True)
+    alpha: float = _f(2.5, "Q-term scale: lambda = alpha / mean|Q1(s, pi(s))|.", positive=True)
+    w1: float = _f(1.0, "VAE reconstruction weight on positive-advantage samples (code: vae_weight).", min=0.0)
+    w2: float = _f(1.0, "Policy-constraint weight (code: mask).", min=0.0)
+    advantage_threshold: float = _f(0.0, "eps_A: advantage a sample must clear to be imitated.")
+    use_epbl: bool = _f(True, "False is the 'without EPBL' ablation: no VAE, a_tilde = dataset action.")
+    advantage_weighted_vae: bool = _f(True, "False is the 'base VAE' ablation: f = w1 on every sample.")
+    use_aapc: bool = _f(True, "False is the 'without AAPC' ablation: always constrain toward a_tilde "
+                        "with weight w2, no advantage test.")
+    normalize_states: bool = _f(True, "Normalize observations with the dataset mean and std (+1e-3).")
+
+
+@dataclass(frozen=True)
+class TD3BCConfig(_Validated):
+    """TD3+BC (Fujimoto & Gu, "A Minimalist Approach to Offline RL", NeurIPS 2021).
+
+    ``L_pi = -lambda mean(Q1(s, pi)) + mean((pi - a)^2)``, ``lambda = alpha / mean|Q1(s, pi)|``;
+    critics as TD3. Actor and twin critics 256-256.
+    """
+
+    name: ClassVar[str] = "td3bc"
+
+    gamma: float = _f(0.99, "Discount factor.", min=0.0, max=1.0)
+    tau: float = _f(0.005, "Soft target update rate.", positive=True, max=1.0)
+    actor_lr: float = _f(3e-4, "Actor learning rate (Adam).", positive=True)
+    critic_lr: float = _f(3e-4, "Twin critics' learning rate (Adam).", positive=True)
+    batch_size: int = _f(256, "Transitions per gradient step.", positive=True)
+    policy_noise: float = _f(0.2, "Std of the target policy smoothing noise.", min=0.0)
+    noise_clip: float = _f(0.5, "Clip of the smoothing noise.", min=0.0)
+    policy_freq: int = _f(2, "Actor and target updates every this many critic updates.", positive=True)
+    alpha: float = _f(2.5, "Q-term scale: lambda = alpha / mean|Q1(s, pi(s))|.", positive=True)
+    normalize_states: bool = _f(True, "Normalize observations with the dataset mean and std (+1e-3).")
+
+
+@dataclass(frozen=True)
+class IQLConfig(_Validated):
+    """IQL (Kostrikov, Nair & Levine, "Offline RL with Implicit Q-Learning", ICLR 2022).
+
+    ``L_V = E[|tau - 1(u < 0)| u^2]`` with ``u = min_i Q_target_i(s, a) - V(s)``;
+    ``L_Q = sum_i MSE(Q_i(s, a), r + gamma (1 - d) V(s'))``;
+    actor: advantage-weighted regression ``mean(min(exp(beta A), max_exp_adv) (pi(s) - a)^2)``
+    on the shared deterministic actor (the Gaussian log-likelihood with fixed std, up to a
+    constant; CORL's deterministic IQL policy). Actor and critics 256-256.
+    """
+
+    name: ClassVar[str] = "iql"
+
+    gamma: float = _f(0.99, "Discount factor.", min=0.0, max=1.0)
+    tau: float = _f(0.005, "Soft target update rate of the critics.", positive=True, max=1.0)
+    actor_lr: float = _f(3e-4, "Actor learning rate (Adam).", positive=True)
+    critic_lr: float = _f(3e-4, "Twin critics' learning rate (Adam).", positive=True)
+    value_lr: float = _f(3e-4, "Value network's learning rate (Adam).", positive=True)
+    batch_size: int = _f(256, "Transitions per gradient step.", positive=True)
+    expectile: float = _f(0.7, "Expectile tau of the value loss.", positive=True, max=1.0)
+    beta: float = _f(3.0, "Inverse temperature of the advantage weights.", min=0.0)
+    max_exp_adv: float = _f(100.0, "Clip of exp(beta * A).", positive=True)
+    normalize_states: bool = _f(True, "Normalize observations with the dataset mean and std (+1e-3).")
+
+
+AlgoConfig = Union[A2PRConfig, TD3BCConfig, IQLConfig]
+
+ALGO_CONFIGS: dict[str, type] = {"a2pr": A2PRConfig, "td3bc": TD3BCConfig, "iql": IQLConfig}
+ALGORITHMS: tuple[str, ...] = tuple(ALGO_CONFIGS)
+
+
+def check_algorithm(algo: Any) -> str:
+    if not isinstance(algo, str) or algo.lower() not in ALGO_CONFIGS:
+        raise ConfigError("algo", f"unknown algorithm {algo!r}; accepted: {list(ALGORITHMS)}")
+    return algo.lower()
+
+
+def resolve_algo_config(
+    algo: str, task: str | None, overrides: Mapping[str, Any] | None = None
+) -> AlgoConfig:
+    """The algorithm's config for ``task``: defaults, then the task preset, then ``overrides``."""
+    algo = check_algorithm(algo)
+    cls = ALGO_CONFIGS[algo]
+    values: dict[str, Any] = {}
+    if task is not None:
+        try:
+            task = parse_task(task).name
+        except ValueError as exc:
+            raise ConfigError("task", str(exc).removeprefix("task: ")) from None
+        if algo == "a2pr":
+            values.update(a2pr_preset(task))
+    values.update(dict(overrides or {}))
+    try:
+        return cls.from_dict(values)
+    except ConfigError as exc:
+        if exc.field in (overrides or {}):
+            raise ConfigError(f"overrides.{exc.field}", str(exc).split(": ", 1)[1]) from None
+        raise
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain JSON-ready dict of a config dataclass (tuples become lists)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        out[f.name] = list(v) if isinstance(v, tuple) else (dict(v) if isinstance(v, Mapping) else v)
+    return out
+
+
+def algo_config_from_dict(algo: str, values: Mapping[str, Any]) -> AlgoConfig:
+    return ALGO_CONFIGS[check_algorithm(algo)].from_dict(values)
+
+
+# --------------------------------------------------------------------------------------------
+# Training runs
+# --------------------------------------------------------------------------------------------
+
+_DEVICE_PATTERN = r"cpu|cuda(:\d+)?|mps"
+
+
+@dataclass(frozen=True)
+class TrainConfig(_Validated):
+    """One training run: what to train, on what, for how long, and the evaluation protocol
+    (ALGORITHM.md section 5)."""
+
+    algo: str = _f("a2pr", "Algorithm.", choices=ALGORITHMS)
+    task: str = _f("hopper-medium-replay", "Task preset and evaluation environment, e.g. hopper-medium-replay.")
+    dataset: str = _f("", "Dataset: a file path (.hdf5, .npz), a Minari dataset id, or a factory name; "
+                      "empty means the task's name.")
+    steps: int = _f(1_000_000, "Gradient steps.", positive=True, max=100_000_000)
+    seed: int = _f(0, "Seed of networks, sampling and evaluation environments (env seeds seed+100...).", min=0)
+    device: str = _f("cpu", "Torch device: cpu, cuda, cuda:N or mps.", pattern=_DEVICE_PATTERN,
+                     pattern_doc="cpu, cuda, cuda:N or mps")
+    threads: int = _f(1, "Torch intra-op threads. 1 is safe on small shared machines "
+                      "(see README, 'Threads').", positive=True, max=256)
+    eval_every: int = _f(5000, "Evaluate every this many steps (0: only at the end).", min=0)
+    eval_episodes: int = _f(10, "Episodes per evaluation.", min=0, max=10_000)
+    checkpoint_every: int = _f(5000, "Checkpoint every this many steps (the last step always).", positive=True)
+    log_every: int = _f(1000, "Report training metrics every this many steps.", positive=True)
+    mc_states: int = _f(10, "States from the initial-state distribution for Monte-Carlo true Q (0: off).",
+                        min=0, max=10_000)
+    mc_dataset_states: int = _f(0, "Dataset states restored from qpos/qvel for Monte-Carlo true Q.",
+                                min=0, max=10_000)
+    noise_sigmas: tuple[float, ...] = _f((), "Observation-noise std devs for noisy-state evaluations.", min=0.0)
+    keep_checkpoints: int = _f(0, "Keep only the newest N checkpoints (0: keep all).", min=0)
+    overrides: dict[str, Any] = _f({}, "Explicit hyperparameter overrides on top of the task preset.")
+
+    def _validate_relations(self) -> None:
+        try:
+            parse_task(self.task)
+        except ValueError as exc:
+            raise ConfigError("task", str(exc).removeprefix("task: ")) from None
+        if len(self.noise_sigmas) > 32:
+            raise ConfigError("noise_sigmas", f"at most 32 values, got {len(self.noise_sigmas)}")
+        self.algo_config()  # validates overrides against the algorithm's fields
+
+    def algo_config(self) -> AlgoConfig:
+        return resolve_algo_config(self.algo, self.task, self.overrides)
+
+    @property
+    def dataset_name(self) -> str:
+        return self.dataset or parse_task(self.task).name

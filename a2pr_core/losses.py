@@ -1,0 +1,143 @@
+"""Losses and targets as pure functions of tensors (no optimizer, no module state).
+
+Shapes: batch-first; rewards, dones, Q and V values are ``(B, 1)``; actions ``(B, act_dim)``.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def smoothed_target_action(
+    target_action: torch.Tensor,
+    noise: torch.Tensor,
+    noise_clip: float,
+    max_action: float,
+) -> torch.Tensor:
+    """TD3 target policy smoothing: ``clip(pi'(s') + clip(noise, -c, c), -max_a, max_a)``.
+
+    ``noise`` is already scaled (``policy_noise * N(0, 1)``); it is passed in so that this
+    stays a pure function.
+    """
+    return (target_action + noise.clamp(-noise_clip, noise_clip)).clamp(-max_action, max_action)
+
+
+def td_target(reward: torch.Tensor, done: torch.Tensor, gamma: float, next_value: torch.Tensor) -> torch.Tensor:
+    """``r + gamma * (1 - d) * next_value``."""
+    return reward + gamma * (1.0 - done) * next_value
+
+
+def twin_critic_loss(q1: torch.Tensor, q2: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """``MSE(Q1, y) + MSE(Q2, y)``."""
+    return F.mse_loss(q1, target) + F.mse_loss(q2, target)
+
+
+def a2pr_value_target(
+    reward: torch.Tensor,
+    done: torch.Tensor,
+    gamma: float,
+    next_q_updated: torch.Tensor,
+    td3_target: torch.Tensor,
+) -> torch.Tensor:
+    """Official A2PR V target: ``min(r + gamma (1-d) min_i Q_i(s', a'), y)`` where ``Q_i`` are the
+    just-updated critics and ``y`` is the TD3 target of the same step."""
+    return torch.minimum(td_target(reward, done, gamma, next_q_updated), td3_target)
+
+
+def vae_sample_weights(
+    advantage: torch.Tensor, w1: float, threshold: float, advantage_weighted: bool
+) -> torch.Tensor:
+    """EPBL weights ``f = w1 * 1(A(s, a) > eps_A)``; the base-VAE ablation uses ``w1`` everywhere."""
+    if not advantage_weighted:
+        return torch.full_like(advantage, w1)
+    return w1 * (advantage > threshold).to(advantage.dtype)
+
+
+def vae_loss(
+    recon: torch.Tensor,
+    action: torch.Tensor,
+    mean: torch.Tensor,
+    std: torch.Tensor,
+    weights: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``mean(f (recon - a)^2) + 0.5 * KL(N(mean, std) || N(0, 1))``, KL averaged over all samples
+    and latent dims (as the official code). Returns (total, recon_term, kl_term)."""
+    recon_term = (weights * (recon - action).square()).mean()
+    kl = -0.5 * (1.0 + torch.log(std.square()) - mean.square() - std.square()).mean()
+    return recon_term + 0.5 * kl, recon_term, kl
+
+
+def q_normalizer(alpha: float, q_pi: torch.Tensor) -> torch.Tensor:
+    """``lambda = alpha / mean(|Q(s, pi(s))|)``, detached (TD3+BC's normalization)."""
+    return alpha / q_pi.abs().mean().detach()
+
+
+def official_constraint(
+    a_vae: torch.Tensor,
+    a_data: torch.Tensor,
+    adv_vae: torch.Tensor,
+    adv_data: torch.Tensor,
+    w2: float,
+    threshold: float,
+    use_aapc: bool,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The official code's AAPC target and weight.
+
+    ``a_tilde = a_vae if A_vae >= A_data else a``;
+    ``weight = w2 * (1(A_vae >= eps_A) + 1(A_data > eps_A))`` (0, w2 or 2 w2), or ``w2`` when the
+    advantage test is ablated. ``a_vae`` is not detached (the official code lets gradient flow
+    through the VAE path). Returns (a_tilde, weight, chose_vae).
+    """
+    chose_vae = adv_vae >= adv_data
+    a_tilde = torch.where(chose_vae, a_vae, a_data)
+    if use_aapc:
+        weight = w2 * ((adv_vae >= threshold).to(a_data.dtype) + (adv_data > threshold).to(a_data.dtype))
+    else:
+        weight = torch.full_like(adv_data, w2)
+    return a_tilde, weight, chose_vae
+
+
+def paper_constraint(
+    a_hat: torch.Tensor,
+    a_data: torch.Tensor,
+    adv_hat: torch.Tensor,
+    adv_data: torch.Tensor,
+    pi: torch.Tensor,
+    threshold: float,
+    use_aapc: bool,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The paper's AAPC target: ``a_tilde = argmax_{a, a_hat} A``, ``a_bar = a_tilde if
+    A(s, a_tilde) >= eps_A else pi(s)`` (a low-advantage state adds no constraint). All targets
+    detached. Returns (a_bar, chose_vae)."""
+    chose_vae = adv_hat >= adv_data
+    a_tilde = torch.where(chose_vae, a_hat, a_data)
+    if use_aapc:
+        adv_tilde = torch.maximum(adv_hat, adv_data)
+        a_bar = torch.where(adv_tilde >= threshold, a_tilde, pi)
+    else:
+        a_bar = a_tilde
+    return a_bar.detach(), chose_vae
+
+
+def regularized_actor_loss(
+    lmbda: torch.Tensor, q_pi: torch.Tensor, pi: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``-lambda mean(Q(s, pi)) + mean(weight (pi - target)^2)``. Returns (total, constraint term)."""
+    constraint = (weight * (pi - target).square()).mean()
+    return -lmbda * q_pi.mean() + constraint, constraint
+
+
+def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
+    """IQL's asymmetric L2: ``mean(|tau - 1(u < 0)| u^2)`` with ``u = Q - V``."""
+    weight = torch.where(diff < 0, 1.0 - expectile, expectile)
+    return (weight * diff.square()).mean()
+
+
+def awr_actor_loss(
+    pi: torch.Tensor, action: torch.Tensor, advantage: torch.Tensor, beta: float, max_weight: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """IQL's advantage-weighted regression on a deterministic actor:
+    ``mean(min(exp(beta A), max_weight) * sum((pi - a)^2))``. Returns (loss, weights)."""
+    weights = torch.exp(beta * advantage.detach()).clamp(max=max_weight)
+    return (weights * (pi - action).square().sum(dim=1, keepdim=True)).mean(), weights

@@ -1,0 +1,107 @@
+"""Networks shared by every algorithm (ALGORITHM.md section 1). ReLU everywhere."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+
+def mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
+    """Linear-ReLU stack: in -> hidden[0] -> ... -> hidden[-1] -> out (no output activation)."""
+    layers: list[nn.Module] = []
+    prev = in_dim
+    for width in hidden:
+        layers += [nn.Linear(prev, width), nn.ReLU()]
+        prev = width
+    layers.append(nn.Linear(prev, out_dim))
+    return nn.Sequential(*layers)
+
+
+@dataclass(frozen=True)
+class ArchSpec:
+    """Hidden-layer widths of each network."""
+
+    actor: tuple[int, ...]
+    critic: tuple[int, ...]
+    value: tuple[int, ...]
+    vae: tuple[int, ...]
+
+
+ARCHS: dict[str, ArchSpec] = {
+    # The authors' code: actor 3x256, each critic and V 4x256, VAE 750-750.
+    "official": ArchSpec((256, 256, 256), (256, 256, 256, 256), (256, 256, 256, 256), (750, 750)),
+    # The paper's hyperparameter table: actor 2 hidden layers, Q and V 3 (no VAE size given:
+    # the code's 750-750).
+    "paper": ArchSpec((256, 256), (256, 256, 256), (256, 256, 256), (750, 750)),
+    # TD3+BC and IQL as published: 256-256 everywhere.
+    "baseline": ArchSpec((256, 256), (256, 256), (256, 256), (750, 750)),
+}
+
+
+class Actor(nn.Module):
+    """Deterministic policy ``max_action * tanh(f(s))``."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int], max_action: float) -> None:
+        super().__init__()
+        self.net = mlp(obs_dim, hidden, act_dim)
+        self.max_action = float(max_action)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.max_action * torch.tanh(self.net(obs))
+
+
+class TwinQ(nn.Module):
+    """Two independent critics Q1, Q2 over ``concat(s, a)``."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int]) -> None:
+        super().__init__()
+        self.q1 = mlp(obs_dim + act_dim, hidden, 1)
+        self.q2 = mlp(obs_dim + act_dim, hidden, 1)
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        sa = torch.cat([obs, act], dim=1)
+        return self.q1(sa), self.q2(sa)
+
+    def q1_value(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return self.q1(torch.cat([obs, act], dim=1))
+
+
+class ValueNet(nn.Module):
+    """State value V(s)."""
+
+    def __init__(self, obs_dim: int, hidden: Sequence[int]) -> None:
+        super().__init__()
+        self.net = mlp(obs_dim, hidden, 1)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs)
+
+
+class VAE(nn.Module):
+    """Conditional VAE over actions (BCQ's, as in the A2PR code): encoder (s, a) -> 750 -> 750 ->
+    (mean, log_std), log_std clamped to [-4, 15]; decoder (s, z) -> 750 -> 750 -> a with
+    ``max_action * tanh``. Latent size ``2 * act_dim``."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int], max_action: float) -> None:
+        super().__init__()
+        self.latent_dim = 2 * act_dim
+        self.encoder = mlp(obs_dim + act_dim, hidden[:-1], hidden[-1])
+        self.mean = nn.Linear(hidden[-1], self.latent_dim)
+        self.log_std = nn.Linear(hidden[-1], self.latent_dim)
+        self.decoder = mlp(obs_dim + self.latent_dim, hidden, act_dim)
+        self.max_action = float(max_action)
+
+    def forward(
+        self, obs: torch.Tensor, act: torch.Tensor, eps: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Reconstruct ``act``: returns (recon, mean, std) with ``z = mean + std * eps``."""
+        h = torch.relu(self.encoder(torch.cat([obs, act], dim=1)))
+        mean = self.mean(h)
+        std = self.log_std(h).clamp(-4.0, 15.0).exp()
+        return self.decode(obs, mean + std * eps), mean, std
+
+    def decode(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        return self.max_action * torch.tanh(self.decoder(torch.cat([obs, z], dim=1)))

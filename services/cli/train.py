@@ -1,0 +1,147 @@
+"""``a2pr train`` (local training, no service) and ``a2pr eval CHECKPOINT``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from a2pr_core.config import ALGORITHMS, ConfigError, TrainConfig
+
+
+def _parse_override(text: str) -> tuple[str, Any]:
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"--set expects KEY=VALUE, got {text!r}")
+    key, raw = text.split("=", 1)
+    try:
+        value: Any = json.loads(raw)
+    except ValueError:
+        value = raw
+    return key.strip(), value
+
+
+def _sigmas(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--noise-sigmas expects numbers separated by commas, got {text!r}") from None
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train locally (no service): progress bar, checkpoints, metrics, final score",
+        description="Train an offline RL algorithm on a dataset and evaluate it on the task's "
+        "environment on the protocol's schedule. Resumes from the newest checkpoint in --out.",
+    )
+    p.add_argument("--algo", default="a2pr", choices=ALGORITHMS, help="algorithm (default: a2pr)")
+    p.add_argument("--task", default="hopper-medium-replay",
+                   help="task preset and evaluation env, e.g. hopper-medium-replay (default)")
+    p.add_argument("--dataset", default="", help="dataset file (.hdf5/.npz), minari:<id>, or a factory "
+                   "name (made if missing); default: the task's name")
+    p.add_argument("--dataset-size", type=int, default=None, help="size of a factory dataset made on demand")
+    p.add_argument("--data-dir", type=Path, default=None, help="dataset directory (default: $A2PR_DATA_DIR or ~/.cache/a2pr/datasets)")
+    p.add_argument("--steps", type=int, default=1_000_000, help="gradient steps (default: 1000000)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:N")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default: 1; see README 'Threads')")
+    p.add_argument("--eval-every", type=int, default=5000, help="evaluate every N steps (default: 5000)")
+    p.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation (default: 10)")
+    p.add_argument("--checkpoint-every", type=int, default=5000, help="checkpoint every N steps (default: 5000)")
+    p.add_argument("--log-every", type=int, default=1000, help="average and log losses every N steps")
+    p.add_argument("--mc-states", type=int, default=10, help="initial states for Monte-Carlo true Q (default: 10)")
+    p.add_argument("--mc-dataset-states", type=int, default=0, help="dataset states (qpos/qvel) for Monte-Carlo true Q")
+    p.add_argument("--noise-sigmas", type=_sigmas, default=[], help="observation-noise sigmas, e.g. 0.1,1.0")
+    p.add_argument("--set", dest="overrides", action="append", type=_parse_override, default=[],
+                   metavar="KEY=VALUE", help="override a hyperparameter, e.g. --set alpha=2.5 --set variant=paper")
+    p.add_argument("--out", type=Path, default=None, help="output directory (default: runs/<algo>-<task>-s<seed>)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("eval", help="evaluate a checkpoint: returns, normalized score, value estimates",
+                       description="Evaluate a checkpoint file on its task's environment.")
+    e.add_argument("checkpoint", type=Path)
+    e.add_argument("--episodes", type=int, default=10)
+    e.add_argument("--seed", type=int, default=None, help="evaluation seed (default: the run's seed)")
+    e.add_argument("--mc-states", type=int, default=0, help="also estimate value error from N initial states")
+    e.add_argument("--noise-sigma", type=float, default=0.0, help="Gaussian noise on observations")
+    e.add_argument("--device", default="cpu")
+    e.add_argument("--json", action="store_true", help="print JSON")
+    e.set_defaults(func=cmd_eval)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from a2pr_core.data import DatasetError, DatasetNotFound, load_dataset
+    from a2pr_core.envs.tasks import parse_task
+    from a2pr_core.training import Trainer
+
+    try:
+        cfg = TrainConfig(
+            algo=args.algo, task=args.task, dataset=args.dataset, steps=args.steps, seed=args.seed,
+            device=args.device, threads=args.threads, eval_every=args.eval_every,
+            eval_episodes=args.eval_episodes, checkpoint_every=args.checkpoint_every,
+            log_every=args.log_every, mc_states=args.mc_states, mc_dataset_states=args.mc_dataset_states,
+            noise_sigmas=tuple(args.noise_sigmas), overrides=dict(args.overrides),
+        )
+    except ConfigError as exc:
+        print(f"a2pr train: {exc}", file=sys.stderr)
+        return 2
+    out = args.out or Path("runs") / f"{cfg.algo}-{parse_task(cfg.task).name}-s{cfg.seed}"
+    try:
+        dataset = load_dataset(cfg.dataset_name, data_dir=args.data_dir, size=args.dataset_size, seed=0)
+        trainer = Trainer(cfg, dataset, out, progress=not args.no_progress)
+    except (DatasetError, DatasetNotFound, ValueError) as exc:
+        print(f"a2pr train: {exc}", file=sys.stderr)
+        return 2
+    print(f"training {cfg.algo} on {dataset.metadata.get('source', cfg.dataset_name)} "
+          f"({len(dataset)} transitions), env {trainer.env_id}, output {out}")
+    result = trainer.run()
+    scores = result.score_history()
+    if scores:
+        last = [s for _, s in scores[-10:]]
+        mean = sum(last) / len(last)
+        se = (sum((x - mean) ** 2 for x in last) / max(len(last) - 1, 1)) ** 0.5 / math.sqrt(len(last))
+        best_step, best = max(scores, key=lambda t: t[1])
+        print(f"final normalized score: {scores[-1][1]:.1f} at step {scores[-1][0]} "
+              f"(last {len(last)} evaluations: {mean:.1f} +- {se:.1f}; best {best:.1f} at step {best_step})")
+    values = [r for r in result.evaluations if r.kind == "value"]
+    if values:
+        m = values[-1].metrics
+        print(f"value estimate {m['q_estimate_mean']:.2f} vs Monte-Carlo true {m['mc_true_mean']:.2f} "
+              f"(error {m['value_error_mean']:+.2f})")
+    print(f"checkpoint: {result.checkpoint}")
+    print(f"metrics: {out / 'metrics.jsonl'}, evaluations: {out / 'evals.jsonl'}")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from a2pr_core.checkpoint import CheckpointError, load_checkpoint
+    from a2pr_core.evaluation import evaluate_returns, monte_carlo_values, value_report
+
+    try:
+        ckpt = load_checkpoint(args.checkpoint, args.device)
+    except CheckpointError as exc:
+        print(f"a2pr eval: {exc}", file=sys.stderr)
+        return 2
+    seed = args.seed if args.seed is not None else int(ckpt.train_config.get("seed", 0))
+    policy = ckpt.policy
+    report = evaluate_returns(policy, ckpt.env_id, args.episodes, seed, ckpt.ref_min_score, ckpt.ref_max_score,
+                              step=ckpt.step, noise_sigma=args.noise_sigma)
+    out: dict[str, Any] = {"checkpoint": str(args.checkpoint), "step": ckpt.step, "algo": ckpt.algo,
+                           "task": ckpt.task, "env_id": ckpt.env_id, **report.metrics}
+    if args.mc_states:
+        v = value_report(ckpt.step, monte_carlo_values(policy, ckpt.env_id, ckpt.gamma, range(args.mc_states), seed))
+        out.update(v.metrics)
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(f"{ckpt.algo} {ckpt.task} step {ckpt.step}: normalized score {out['normalized_score']:.1f} "
+              f"(return {out['mean_return']:.1f} +- {out['std_return']:.1f} over {args.episodes} episodes"
+              + (f", noise sigma {args.noise_sigma}" if args.noise_sigma else "") + ")")
+        if args.mc_states:
+            print(f"value estimate {out['q_estimate_mean']:.2f} vs Monte-Carlo true {out['mc_true_mean']:.2f} "
+                  f"(error {out['value_error_mean']:+.2f})")
+    return 0
