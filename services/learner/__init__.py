@@ -1,0 +1,1 @@
+"""The gRPC learner service: run registry, training threads, checkpoint streaming."""

@@ -1,0 +1,675 @@
+"""The learner's logic, free of gRPC: validation, run management, streams, evaluation records.
+
+``LearnerHandler`` takes and returns ``services.records`` objects and raises the domain
+exceptions below (each naming the offending field); ``servicer.py`` maps them to gRPC status
+codes. Each run trains in its own thread; callbacks from the training thread only append to
+bounded queues, write the registry and the telemetry sinks, so a slow watcher or checkpoint
+consumer never blocks training.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import re
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from services.learner.registry import RunRegistry
+from services.learner.streams import CHUNK_SIZE, Broadcaster, CheckpointSignal, checkpoint_chunks
+from services.records import (
+    CheckpointChunk,
+    CheckpointInfo,
+    EvalResult,
+    RunEvent,
+    RunInfo,
+    RunState,
+    TrainingProgress,
+    TrainingSpec,
+    eval_result_from_report,
+)
+from services.telemetry.mcap_sink import McapSink, segment_paths
+from services.telemetry.prometheus_sink import LearnerMetrics, PrometheusSink
+from services.telemetry.sinks import FanOutSink, NullSink, TelemetrySink
+
+log = logging.getLogger(__name__)
+
+MAX_STEPS = 100_000_000
+MAX_SIGMAS = 16
+MAX_OVERRIDES = 64
+MAX_RESULTS_PER_REPORT = 1000
+MAX_SKIPPED_PER_REPORT = 10_000
+MAX_PAGE_SIZE = 1000
+_RUN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+_DATASET_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+-]{0,254}")
+_DATASET_SUFFIXES = (".hdf5", ".h5", ".npz")
+
+
+class LearnerError(Exception):
+    """A request the learner refuses; ``field`` names the offending request field."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+
+
+class InvalidArgument(LearnerError):
+    """A malformed request (gRPC INVALID_ARGUMENT)."""
+
+
+class NotFound(LearnerError):
+    """An unknown run or dataset (gRPC NOT_FOUND)."""
+
+
+class ResourceExhausted(LearnerError):
+    """Too many active runs (gRPC RESOURCE_EXHAUSTED)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ResolvedSpec:
+    """A validated spec: the core's TrainConfig, the resolved algorithm config and the dataset."""
+
+    train_config: Any  # a2pr_core.config.TrainConfig
+    algo_config: dict[str, Any]
+    dataset_source: str  # a file path under the data directory, or a factory name
+
+
+class _ActiveRun:
+    """A run with a training thread in this learner process."""
+
+    def __init__(self, run_id: str, watcher_queue: int) -> None:
+        self.run_id = run_id
+        self.stop_event = threading.Event()
+        self.done = threading.Event()
+        self.shutting_down = False
+        self.events = Broadcaster(watcher_queue)
+        self.checkpoints = CheckpointSignal()
+        self.thread: threading.Thread | None = None
+        self.last_step = 0
+        self.last_time = time.monotonic()
+
+
+class _RunTelemetry:
+    """One run's open sinks, kept open after training ends so late evaluation results land."""
+
+    def __init__(self, sink: TelemetrySink, prometheus: PrometheusSink | None) -> None:
+        self.sink = sink
+        self.prometheus = prometheus
+        self.last_used = time.monotonic()
+
+
+class _RunCallbacks:
+    """The core Trainer's callbacks for one run (``a2pr_core.training.TrainingCallbacks``)."""
+
+    def __init__(self, handler: LearnerHandler, active: _ActiveRun, total_steps: int) -> None:
+        self.handler = handler
+        self.active = active
+        self.total_steps = total_steps
+
+    def on_metrics(self, step: int, metrics: dict[str, float]) -> None:
+        self.handler._on_progress(self.active, step, self.total_steps, metrics)
+
+    def on_checkpoint(self, step: int, path: Path) -> None:
+        self.handler._on_checkpoint(self.active, step, Path(path))
+
+    def on_eval(self, step: int, report: Any) -> None:
+        result = eval_result_from_report(report, evaluator="learner")
+        self.handler._record_results(self.active.run_id, [result])
+
+
+class LearnerHandler:
+    """Runs, their training threads, their streams and their evaluation records.
+
+    ``root_dir`` holds ``registry.sqlite`` and ``runs/<run_id>/`` (the trainer's output:
+    ``checkpoints/step_XXXXXXXX.a2pr``; and ``telemetry-NNN.mcap``). Datasets are read from
+    ``data_dir`` (made there when a factory name is missing and ``make_missing_datasets``).
+    ``trainer_factory`` builds the trainer (default ``a2pr_core.training.Trainer``; same
+    signature), so tests and benchmarks can substitute one.
+    """
+
+    def __init__(
+        self,
+        root_dir: Path,
+        data_dir: Path | None = None,
+        metrics: LearnerMetrics | None = None,
+        max_active_runs: int = 4,
+        max_steps: int = MAX_STEPS,
+        watcher_queue: int = 256,
+        chunk_size: int = CHUNK_SIZE,
+        mcap: bool = True,
+        make_missing_datasets: bool = True,
+        telemetry_linger_s: float = 600.0,
+        poll_s: float = 0.5,
+        trainer_factory: Callable[..., Any] | None = None,
+    ) -> None:
+        from a2pr_core.data.paths import default_data_dir
+
+        self.root_dir = Path(root_dir).resolve()
+        self.data_dir = Path(data_dir).resolve() if data_dir is not None else default_data_dir().resolve()
+        self.runs_dir = self.root_dir / "runs"
+        self.runs_dir.mkdir(parents=True, exist_ok=True)
+        self.registry = RunRegistry(self.root_dir / "registry.sqlite")
+        self.metrics = metrics
+        self.max_active_runs = max_active_runs
+        self.max_steps = max_steps
+        self.watcher_queue = watcher_queue
+        self.chunk_size = chunk_size
+        self.mcap = mcap
+        self.make_missing_datasets = make_missing_datasets
+        self.telemetry_linger_s = telemetry_linger_s
+        self.poll_s = poll_s
+        self._trainer_factory = trainer_factory
+        self._lock = threading.RLock()
+        self._active: dict[str, _ActiveRun] = {}
+        self._telemetry: dict[str, _RunTelemetry] = {}
+        self._closing = threading.Event()
+        self._janitor = threading.Thread(target=self._close_idle_telemetry, name="a2pr-telemetry-janitor", daemon=True)
+        self._janitor.start()
+
+    # ------------------------------------------------------------------------- validation
+
+    def run_dir(self, run_id: str) -> Path:
+        return self.runs_dir / run_id
+
+    def validate_spec(self, spec: TrainingSpec) -> ResolvedSpec:
+        """Check every field of ``spec``; raise InvalidArgument/NotFound naming it."""
+        from a2pr_core.config import ALGORITHMS, ConfigError, TrainConfig, config_to_dict, resolve_algo_config
+        from a2pr_core.envs.tasks import parse_task
+
+        if not isinstance(spec.algorithm, str) or spec.algorithm.lower() not in ALGORITHMS:
+            raise InvalidArgument(
+                "spec.algorithm", f"unknown algorithm {_short(spec.algorithm)}; accepted: {list(ALGORITHMS)}"
+            )
+        algorithm = spec.algorithm.lower()
+        if not spec.task or len(spec.task) > 128:
+            raise InvalidArgument("spec.task", f"expected a task name such as 'hopper-medium-replay', got {_short(spec.task)}")
+        try:
+            task = parse_task(spec.task)
+        except ValueError as exc:
+            raise InvalidArgument("spec.task", str(exc).removeprefix("task: ")) from None
+        _check_int("spec.steps", spec.steps, minimum=1, maximum=self.max_steps)
+        _check_int("spec.seed", spec.seed, minimum=0, maximum=2**31 - 1)
+        for name in ("checkpoint_every", "eval_every", "log_every"):
+            _check_int(f"spec.{name}", getattr(spec, name), minimum=1, maximum=self.max_steps)
+        _check_int("spec.eval_episodes", spec.eval_episodes, minimum=0, maximum=10_000)
+        _check_int("spec.mc_states", spec.mc_states, minimum=0, maximum=10_000)
+        _check_int("spec.mc_dataset_states", spec.mc_dataset_states, minimum=0, maximum=10_000)
+        if len(spec.noise_sigmas) > MAX_SIGMAS:
+            raise InvalidArgument("spec.noise_sigmas", f"at most {MAX_SIGMAS} sigmas, got {len(spec.noise_sigmas)}")
+        for i, sigma in enumerate(spec.noise_sigmas):
+            if not isinstance(sigma, (int, float)) or not math.isfinite(sigma) or sigma < 0:
+                raise InvalidArgument(f"spec.noise_sigmas[{i}]", f"expected a finite number >= 0, got {sigma!r}")
+        if len(set(spec.noise_sigmas)) != len(spec.noise_sigmas):
+            raise InvalidArgument("spec.noise_sigmas", f"sigmas must be distinct, got {list(spec.noise_sigmas)}")
+        overrides = dict(spec.overrides)
+        if len(overrides) > MAX_OVERRIDES:
+            raise InvalidArgument("spec.overrides", f"at most {MAX_OVERRIDES} overrides, got {len(overrides)}")
+        try:
+            algo_config = resolve_algo_config(algorithm, task.name, overrides)
+        except ConfigError as exc:
+            raise InvalidArgument(f"spec.{exc.field}", str(exc).split(": ", 1)[-1]) from None
+        except (TypeError, ValueError) as exc:
+            raise InvalidArgument("spec.overrides", str(exc)) from None
+        source = self._resolve_dataset(spec.dataset or task.name)
+        values: dict[str, Any] = {
+            "algo": algorithm,
+            "task": task.name,
+            "dataset": source,
+            "steps": spec.steps,
+            "seed": spec.seed if spec.seed is not None else 0,
+            "device": "cpu",
+            "threads": 1,
+            "noise_sigmas": tuple(float(s) for s in spec.noise_sigmas),
+            "overrides": overrides,
+        }
+        for name in ("checkpoint_every", "eval_every", "log_every", "eval_episodes", "mc_states", "mc_dataset_states"):
+            value = getattr(spec, name)
+            if value is not None:
+                values[name] = value
+        try:
+            train_config = TrainConfig(**values)
+        except ConfigError as exc:
+            raise InvalidArgument(f"spec.{exc.field}", str(exc).split(": ", 1)[-1]) from None
+        return ResolvedSpec(train_config, config_to_dict(algo_config), source)
+
+    def _resolve_dataset(self, name: str) -> str:
+        """A dataset name -> a file under the data directory or a known factory name."""
+        field = "spec.dataset"
+        if not isinstance(name, str) or not _DATASET_NAME.fullmatch(name) or ".." in name:
+            raise InvalidArgument(
+                field,
+                f"expected a file name in the learner's data directory or a dataset factory name "
+                f"(letters, digits, '.', '_', '+', '-'; no path separators or '..'), got {_short(name)}",
+            )
+        candidates = [self.data_dir / name]
+        if not name.lower().endswith(_DATASET_SUFFIXES):
+            candidates += [self.data_dir / f"{name}{suffix}" for suffix in _DATASET_SUFFIXES]
+        for path in candidates:
+            resolved = path.resolve()
+            if resolved.is_file() and resolved.is_relative_to(self.data_dir):
+                return str(resolved)
+        if name.lower().endswith(_DATASET_SUFFIXES):
+            raise NotFound(field, f"no dataset file {name!r} in the learner's data directory")
+        try:
+            from a2pr_core.data.factory import catalog
+        except ImportError:
+            raise NotFound(field, f"no dataset {name!r} in the learner's data directory") from None
+        try:
+            path = Path(catalog.dataset_path(name, self.data_dir))
+        except (ValueError, KeyError, FileNotFoundError):
+            raise NotFound(
+                field, f"no dataset {name!r}: neither a file in the learner's data directory nor a factory name"
+            ) from None
+        if not path.is_file() and not self.make_missing_datasets:
+            raise NotFound(field, f"dataset {name!r} has not been made yet (a2pr data make {name})")
+        return name
+
+    # ------------------------------------------------------------------------------ runs
+
+    def start_training(self, spec: TrainingSpec) -> RunInfo:
+        resolved = self.validate_spec(spec)
+        from a2pr_core.config import config_to_dict
+
+        with self._lock:
+            if self._closing.is_set():
+                raise ResourceExhausted("server", "the learner is shutting down")
+            active_count = sum(1 for a in self._active.values() if not a.done.is_set())
+            if active_count >= self.max_active_runs:
+                raise ResourceExhausted(
+                    "spec", f"{active_count} runs are active, the learner's limit is {self.max_active_runs}; "
+                    "stop one or wait"
+                )
+            cfg = resolved.train_config
+            run_id = f"{time.strftime('%Y%m%d-%H%M%S')}-{cfg.algo}-{cfg.task}-{uuid.uuid4().hex[:6]}"
+            run = self.registry.create_run(
+                run_id, spec, config_to_dict(cfg), resolved.algo_config, total_steps=cfg.steps
+            )
+            self._launch(run, cfg, resolved.dataset_source, spec.evaluate_in_learner)
+        return self.get_run(run_id)
+
+    def resume_interrupted(self) -> list[str]:
+        """Restart every INTERRUPTED run from its newest checkpoint; returns their ids."""
+        from a2pr_core.config import TrainConfig
+
+        runs, _ = self.registry.list(states=[RunState.INTERRUPTED], limit=MAX_PAGE_SIZE)
+        resumed = []
+        for run in runs:
+            try:
+                values = dict(run.train_config)
+                values["noise_sigmas"] = tuple(values.get("noise_sigmas", ()))
+                cfg = TrainConfig(**values)
+            except Exception as exc:  # a registry row from an incompatible version
+                self.registry.set_state(run.run_id, RunState.FAILED, f"cannot resume: {exc}")
+                continue
+            with self._lock:
+                self._launch(run, cfg, cfg.dataset, run.spec.evaluate_in_learner, resume_step=run.step)
+            resumed.append(run.run_id)
+            log.info("resuming run %s from step %d", run.run_id, run.last_checkpoint_step)
+        return resumed
+
+    def _launch(
+        self, run: RunInfo, cfg: Any, dataset_source: str, evaluate: bool, resume_step: int | None = None
+    ) -> None:
+        active = _ActiveRun(run.run_id, self.watcher_queue)
+        self._active[run.run_id] = active
+        if resume_step is not None:
+            self.registry.set_state(run.run_id, RunState.PENDING)
+        telemetry = self._open_telemetry(run)
+        if resume_step is not None and telemetry.prometheus is not None:
+            telemetry.prometheus.start_counting_at(resume_step)
+        active.last_step = resume_step or 0
+        active.thread = threading.Thread(
+            target=self._train, args=(active, cfg, dataset_source, evaluate), name=f"a2pr-train-{run.run_id}",
+            daemon=True,
+        )
+        active.thread.start()
+        if self.metrics is not None:
+            self.metrics.active_runs.inc()
+
+    def _train(self, active: _ActiveRun, cfg: Any, dataset_source: str, evaluate: bool) -> None:
+        import torch
+
+        torch.set_num_threads(1)
+        run_id = active.run_id
+        state, error = RunState.FAILED, ""
+        try:
+            from a2pr_core.data import load_dataset
+            from a2pr_core.envs.tasks import parse_task
+
+            dataset = load_dataset(
+                dataset_source,
+                data_dir=self.data_dir,
+                env_id=parse_task(cfg.task).env_id,
+                make_missing=self.make_missing_datasets,
+            )
+            if active.stop_event.is_set():
+                state = RunState.INTERRUPTED if active.shutting_down else RunState.STOPPED
+                return
+            self._set_state(active, RunState.RUNNING)
+            if self._trainer_factory is not None:
+                trainer_factory = self._trainer_factory
+            else:
+                from a2pr_core.training import Trainer as trainer_factory
+            trainer = trainer_factory(
+                cfg, dataset, self.run_dir(run_id), callbacks=[_RunCallbacks(self, active, cfg.steps)], evaluate=evaluate
+            )
+            result = trainer.run(stop_event=active.stop_event)
+            final_step = int(getattr(result, "step", active.last_step) or active.last_step)
+            if final_step >= cfg.steps:
+                state = RunState.COMPLETED
+            elif active.shutting_down:
+                state = RunState.INTERRUPTED
+            else:
+                state = RunState.STOPPED
+        except Exception as exc:
+            log.exception("run %s failed", run_id)
+            state, error = RunState.FAILED, f"{type(exc).__name__}: {exc}"
+        finally:
+            try:
+                self._set_state(active, state, error)
+            finally:
+                active.done.set()
+                active.checkpoints.notify()
+                active.events.close()
+                if self.metrics is not None:
+                    self.metrics.active_runs.dec()
+                with self._lock:
+                    if self._telemetry.get(run_id) is not None:
+                        self._telemetry[run_id].last_used = time.monotonic()
+
+    def _set_state(self, active: _ActiveRun, state: RunState, error: str = "") -> None:
+        self.registry.set_state(active.run_id, state, error)
+        run = self.registry.get(active.run_id)
+        if run is not None:
+            active.events.publish(RunEvent(run=self._with_files(run)))
+
+    # ------------------------------------------------------------------ training callbacks
+
+    def _on_progress(self, active: _ActiveRun, step: int, total: int, metrics: Mapping[str, float]) -> None:
+        now = time.monotonic()
+        elapsed = now - active.last_time
+        rate = (step - active.last_step) / elapsed if elapsed > 0 and step > active.last_step else 0.0
+        active.last_step, active.last_time = step, now
+        clean = {str(k): float(v) for k, v in metrics.items() if isinstance(v, (int, float))}
+        progress = TrainingProgress(step=step, total_steps=total, steps_per_second=rate, metrics=clean)
+        self.registry.update_progress(active.run_id, step, rate, clean)
+        active.events.publish(RunEvent(progress=progress))
+        self._telemetry_for(active.run_id).sink.on_metrics(progress)
+
+    def _on_checkpoint(self, active: _ActiveRun, step: int, path: Path) -> None:
+        try:
+            st = path.stat()
+            info = CheckpointInfo(step=step, size_bytes=st.st_size, written_at=st.st_mtime, file_name=path.name)
+        except OSError:
+            info = CheckpointInfo(step=step, size_bytes=0, written_at=time.time(), file_name=path.name)
+        self.registry.update_checkpoint(active.run_id, step)
+        active.checkpoints.notify()
+        active.events.publish(RunEvent(checkpoint=info))
+        self._telemetry_for(active.run_id).sink.on_checkpoint(info)
+
+    # --------------------------------------------------------------------------- telemetry
+
+    def _open_telemetry(self, run: RunInfo) -> _RunTelemetry:
+        with self._lock:
+            existing = self._telemetry.get(run.run_id)
+            if existing is not None:
+                existing.last_used = time.monotonic()
+                return existing
+            sinks: list[TelemetrySink] = []
+            prometheus = None
+            if self.metrics is not None:
+                prometheus = self.metrics.sink(run.run_id, run.spec.algorithm.lower(), run.train_config.get("task", run.spec.task))
+                sinks.append(prometheus)
+            if self.mcap:
+                try:
+                    sinks.append(McapSink(self.run_dir(run.run_id), run))
+                except OSError:
+                    log.exception("run %s: cannot open its MCAP file; telemetry goes to Prometheus only", run.run_id)
+            telemetry = _RunTelemetry(FanOutSink(sinks) if sinks else NullSink(), prometheus)
+            self._telemetry[run.run_id] = telemetry
+            return telemetry
+
+    def _telemetry_for(self, run_id: str) -> _RunTelemetry:
+        with self._lock:
+            telemetry = self._telemetry.get(run_id)
+            if telemetry is not None:
+                telemetry.last_used = time.monotonic()
+                return telemetry
+        run = self.registry.get(run_id)
+        assert run is not None
+        return self._open_telemetry(run)
+
+    def _close_idle_telemetry(self) -> None:
+        while not self._closing.wait(5.0):
+            now = time.monotonic()
+            with self._lock:
+                idle = [
+                    run_id
+                    for run_id, t in self._telemetry.items()
+                    if now - t.last_used > self.telemetry_linger_s
+                    and (run_id not in self._active or self._active[run_id].done.is_set())
+                ]
+                closing = [self._telemetry.pop(run_id) for run_id in idle]
+            for t in closing:
+                t.sink.close()
+
+    # ------------------------------------------------------------------------------- reads
+
+    def _get(self, run_id: str) -> RunInfo:
+        if not isinstance(run_id, str) or not _RUN_ID.fullmatch(run_id):
+            raise InvalidArgument("run_id", f"expected a run id (letters, digits, '.', '_', '-'), got {_short(run_id)}")
+        run = self.registry.get(run_id)
+        if run is None:
+            raise NotFound("run_id", f"no run {run_id!r}")
+        return run
+
+    def _with_files(self, run: RunInfo) -> RunInfo:
+        files = tuple(str(p.relative_to(self.root_dir)) for p in segment_paths(self.run_dir(run.run_id)))
+        return dataclasses.replace(run, mcap_files=files)
+
+    def get_run(self, run_id: str) -> RunInfo:
+        return self._with_files(self._get(run_id))
+
+    def list_runs(
+        self, states: Sequence[RunState] = (), page_size: int = 0, page_token: str = ""
+    ) -> tuple[list[RunInfo], str]:
+        if page_size < 0 or page_size > MAX_PAGE_SIZE:
+            raise InvalidArgument("page_size", f"expected 0..{MAX_PAGE_SIZE}, got {page_size}")
+        limit = page_size or 100
+        offset = 0
+        if page_token:
+            if not page_token.isdigit() or len(page_token) > 12:
+                raise InvalidArgument("page_token", f"expected a next_page_token from ListRuns, got {_short(page_token)}")
+            offset = int(page_token)
+        runs, more = self.registry.list(states, limit=limit, offset=offset)
+        return [self._with_files(r) for r in runs], (str(offset + limit) if more else "")
+
+    def stop_training(self, run_id: str) -> RunInfo:
+        run = self._get(run_id)
+        with self._lock:
+            active = self._active.get(run_id)
+        if active is not None and not active.done.is_set():
+            active.stop_event.set()
+        return self._with_files(run)
+
+    # ----------------------------------------------------------------------------- streams
+
+    def watch_run(
+        self, run_id: str, include_history: bool = False, is_active: Callable[[], bool] = lambda: True
+    ) -> Iterator[RunEvent]:
+        """The run's snapshot, optionally its recorded results, then its live events until it ends."""
+        self._get(run_id)
+        with self._lock:
+            active = self._active.get(run_id)
+        sub = active.events.subscribe() if active is not None else None
+        if self.metrics is not None:
+            self.metrics.watchers.inc()
+        try:
+            yield RunEvent(run=self.get_run(run_id))
+            if include_history:
+                for result in self.registry.evaluations(run_id):
+                    yield RunEvent(evaluation=result)
+            if sub is None:
+                return
+            while is_active() and not self._closing.is_set():
+                events, dropped, closed = sub.get(self.poll_s)
+                for i, event in enumerate(events):
+                    yield dataclasses.replace(event, dropped_events=dropped) if i == 0 and dropped else event
+                if closed:
+                    return
+        finally:
+            if sub is not None and active is not None:
+                active.events.unsubscribe(sub)
+            if self.metrics is not None:
+                self.metrics.watchers.dec()
+
+    def stream_checkpoints(
+        self,
+        run_id: str,
+        from_step: int = 0,
+        existing_only: bool = False,
+        latest_only: bool = False,
+        is_active: Callable[[], bool] = lambda: True,
+    ) -> Iterator[CheckpointChunk]:
+        """The run's checkpoint files with step >= from_step as chunks (see learner.proto)."""
+        from a2pr_core.checkpoint import list_checkpoints
+
+        run = self._get(run_id)
+        _check_int("from_step", from_step, minimum=0, maximum=self.max_steps)
+        ckpt_dir = self.run_dir(run_id) / "checkpoints"
+        with self._lock:
+            active = self._active.get(run_id)
+        sent_up_to = from_step - 1
+        generation = -1
+        if self.metrics is not None:
+            self.metrics.watchers.inc()
+        try:
+            while is_active() and not self._closing.is_set():
+                ended = active is None or active.done.is_set()
+                if active is not None:
+                    generation = active.checkpoints.generation
+                pending = [(s, p) for s, p in list_checkpoints(ckpt_dir) if s > sent_up_to]
+                if pending:
+                    index = len(pending) - 1 if latest_only else 0
+                    step, path = pending[index]
+                    skipped = [s for s, _ in pending[:index]]
+                    final = step >= run.total_steps or (ended and index == len(pending) - 1)
+                    try:
+                        for chunk in checkpoint_chunks(path, step, skipped, final, self.chunk_size):
+                            if self.metrics is not None:
+                                self.metrics.stream_bytes.inc(len(chunk.data))
+                            yield chunk
+                    except FileNotFoundError:
+                        log.info("run %s: checkpoint %d was removed before it could be streamed", run_id, step)
+                    sent_up_to = step
+                    continue
+                if ended or existing_only:
+                    return
+                assert active is not None
+                active.checkpoints.wait(generation, self.poll_s)
+        finally:
+            if self.metrics is not None:
+                self.metrics.watchers.dec()
+
+    # -------------------------------------------------------------------------- evaluation
+
+    def report_evaluation(
+        self, run_id: str, results: Sequence[EvalResult], skipped_steps: Sequence[int] = ()
+    ) -> tuple[int, int]:
+        """Record results (idempotent by run, step, kind, sigma) and skipped checkpoints;
+        returns (newly recorded, duplicates)."""
+        run = self._get(run_id)
+        if len(results) > MAX_RESULTS_PER_REPORT:
+            raise InvalidArgument("results", f"at most {MAX_RESULTS_PER_REPORT} results per call, got {len(results)}")
+        if len(skipped_steps) > MAX_SKIPPED_PER_REPORT:
+            raise InvalidArgument("skipped_steps", f"at most {MAX_SKIPPED_PER_REPORT} per call, got {len(skipped_steps)}")
+        for i, r in enumerate(results):
+            _check_int(f"results[{i}].step", r.step, minimum=0, maximum=run.total_steps)
+            _check_int(f"results[{i}].episodes", r.episodes, minimum=0, maximum=10**9)
+            if not math.isfinite(r.noise_sigma) or r.noise_sigma < 0:
+                raise InvalidArgument(f"results[{i}].noise_sigma", f"expected a finite number >= 0, got {r.noise_sigma!r}")
+            if len(r.extra) > 64 or len(r.evaluator) > 256:
+                raise InvalidArgument(f"results[{i}]", "at most 64 extra figures and a 256-character evaluator name")
+        for i, step in enumerate(skipped_steps):
+            _check_int(f"skipped_steps[{i}]", step, minimum=0, maximum=run.total_steps)
+        recorded, duplicates = self._record_results(run_id, results)
+        if skipped_steps:
+            new = self.registry.add_skipped(run_id, skipped_steps)
+            if new:
+                self._telemetry_for(run_id).sink.on_skipped(list(skipped_steps)[:new])
+        return recorded, duplicates
+
+    def _record_results(self, run_id: str, results: Sequence[EvalResult]) -> tuple[int, int]:
+        recorded = duplicates = 0
+        with self._lock:
+            active = self._active.get(run_id)
+        for result in results:
+            if not self.registry.add_evaluation(run_id, result):
+                duplicates += 1
+                continue
+            recorded += 1
+            if active is not None:
+                active.events.publish(RunEvent(evaluation=result))
+            telemetry = self._telemetry_for(run_id)
+            if telemetry.prometheus is not None:
+                self._note_checkpoint_time(run_id, result.step, telemetry.prometheus)
+            telemetry.sink.on_eval(result)
+        return recorded, duplicates
+
+    def _note_checkpoint_time(self, run_id: str, step: int, sink: PrometheusSink) -> None:
+        from a2pr_core.checkpoint import checkpoint_path
+
+        try:
+            sink.checkpoint_written_at(step, checkpoint_path(self.run_dir(run_id) / "checkpoints", step).stat().st_mtime)
+        except OSError:
+            pass
+
+    def evaluations(self, run_id: str) -> list[EvalResult]:
+        self._get(run_id)
+        return self.registry.evaluations(run_id)
+
+    # ---------------------------------------------------------------------------- shutdown
+
+    def close(self, timeout: float = 30.0) -> None:
+        """Stop every training thread (their runs become INTERRUPTED, to resume on restart),
+        end the streams, close telemetry files and the registry."""
+        self._closing.set()
+        with self._lock:
+            actives = list(self._active.values())
+        for active in actives:
+            if not active.done.is_set():
+                active.shutting_down = True
+                active.stop_event.set()
+        deadline = time.monotonic() + timeout
+        for active in actives:
+            if active.thread is not None:
+                active.thread.join(max(0.0, deadline - time.monotonic()))
+                if active.thread.is_alive():
+                    log.warning("run %s did not stop within %.0f s", active.run_id, timeout)
+        with self._lock:
+            telemetry = list(self._telemetry.values())
+            self._telemetry.clear()
+        for t in telemetry:
+            t.sink.close()
+        self._janitor.join(timeout=1.0)
+        self.registry.close()
+
+
+def _check_int(field: str, value: object, minimum: int, maximum: int) -> None:
+    """None passes (the default applies); otherwise an int within [minimum, maximum]."""
+    if value is None:
+        return
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise InvalidArgument(field, f"expected an integer, got {_short(value)}")
+    if value < minimum or value > maximum:
+        raise InvalidArgument(field, f"expected a value in [{minimum}, {maximum}], got {value}")
+
+
+def _short(value: object, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"

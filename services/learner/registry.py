@@ -1,0 +1,235 @@
+"""The run registry: one SQLite file under the learner's root directory.
+
+Tables: ``runs`` (one row per run: state, spec, resolved configs, progress, newest checkpoint),
+``evaluations`` (results keyed ``(run_id, step, kind, sigma)``: a second report of the same key
+is a duplicate and changes nothing) and ``skipped`` (checkpoints an evaluator passed over).
+Every update is one transaction; the database runs in WAL mode, so a crash leaves the last
+committed state. Opening the registry marks runs that were PENDING or RUNNING (the previous
+learner died under them) as INTERRUPTED, so the server can resume them.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from services.records import EvalResult, RunInfo, RunState, TrainingSpec, sigma_key
+
+SCHEMA_VERSION = 1
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS runs (
+    run_id TEXT PRIMARY KEY,
+    state TEXT NOT NULL,
+    spec_json TEXT NOT NULL,
+    train_config_json TEXT NOT NULL,
+    algo_config_json TEXT NOT NULL,
+    created_at REAL NOT NULL,
+    updated_at REAL NOT NULL,
+    step INTEGER NOT NULL DEFAULT 0,
+    total_steps INTEGER NOT NULL,
+    last_checkpoint_step INTEGER NOT NULL DEFAULT -1,
+    error TEXT NOT NULL DEFAULT '',
+    steps_per_second REAL NOT NULL DEFAULT 0,
+    latest_metrics_json TEXT NOT NULL DEFAULT '{}'
+);
+CREATE INDEX IF NOT EXISTS runs_by_created ON runs (created_at DESC, run_id DESC);
+CREATE TABLE IF NOT EXISTS evaluations (
+    run_id TEXT NOT NULL REFERENCES runs (run_id),
+    step INTEGER NOT NULL,
+    kind TEXT NOT NULL,
+    sigma REAL NOT NULL,
+    result_json TEXT NOT NULL,
+    recorded_at REAL NOT NULL,
+    PRIMARY KEY (run_id, step, kind, sigma)
+);
+CREATE TABLE IF NOT EXISTS skipped (
+    run_id TEXT NOT NULL REFERENCES runs (run_id),
+    step INTEGER NOT NULL,
+    recorded_at REAL NOT NULL,
+    PRIMARY KEY (run_id, step)
+);
+"""
+
+
+class RunRegistry:
+    """Thread-safe access to the registry file (one connection, one lock)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        self._conn = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None)
+        self._conn.row_factory = sqlite3.Row
+        with self._lock:
+            self._conn.execute("PRAGMA journal_mode=WAL")
+            self._conn.execute("PRAGMA synchronous=FULL")
+            self._conn.execute("PRAGMA foreign_keys=ON")
+            self._conn.executescript(_SCHEMA)
+            self._conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+        self.interrupted = self._mark_interrupted()
+
+    def close(self) -> None:
+        with self._lock:
+            self._conn.close()
+
+    # ------------------------------------------------------------------------------ writes
+
+    def _write(self, sql: str, params: Sequence[Any]) -> int:
+        with self._lock:
+            self._conn.execute("BEGIN IMMEDIATE")
+            try:
+                cur = self._conn.execute(sql, params)
+                self._conn.execute("COMMIT")
+            except BaseException:
+                self._conn.execute("ROLLBACK")
+                raise
+            return cur.rowcount
+
+    def _mark_interrupted(self) -> list[str]:
+        with self._lock:
+            rows = self._conn.execute(
+                "SELECT run_id FROM runs WHERE state IN (?, ?)",
+                (RunState.PENDING.value, RunState.RUNNING.value),
+            ).fetchall()
+        ids = [r["run_id"] for r in rows]
+        for run_id in ids:
+            self.set_state(run_id, RunState.INTERRUPTED)
+        return ids
+
+    def create_run(
+        self,
+        run_id: str,
+        spec: TrainingSpec,
+        train_config: Mapping[str, Any],
+        algo_config: Mapping[str, Any],
+        total_steps: int,
+    ) -> RunInfo:
+        now = time.time()
+        self._write(
+            "INSERT INTO runs (run_id, state, spec_json, train_config_json, algo_config_json,"
+            " created_at, updated_at, total_steps) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            (
+                run_id,
+                RunState.PENDING.value,
+                json.dumps(spec.to_dict()),
+                json.dumps(dict(train_config)),
+                json.dumps(dict(algo_config)),
+                now,
+                now,
+                total_steps,
+            ),
+        )
+        return self.get(run_id)  # type: ignore[return-value]
+
+    def set_state(self, run_id: str, state: RunState, error: str = "") -> None:
+        self._write(
+            "UPDATE runs SET state = ?, error = ?, updated_at = ? WHERE run_id = ?",
+            (state.value, error, time.time(), run_id),
+        )
+
+    def update_progress(
+        self, run_id: str, step: int, steps_per_second: float, metrics: Mapping[str, float]
+    ) -> None:
+        self._write(
+            "UPDATE runs SET step = ?, steps_per_second = ?, latest_metrics_json = ?, updated_at = ?"
+            " WHERE run_id = ?",
+            (step, steps_per_second, json.dumps(dict(metrics)), time.time(), run_id),
+        )
+
+    def update_checkpoint(self, run_id: str, step: int) -> None:
+        self._write(
+            "UPDATE runs SET last_checkpoint_step = MAX(last_checkpoint_step, ?),"
+            " step = MAX(step, ?), updated_at = ? WHERE run_id = ?",
+            (step, step, time.time(), run_id),
+        )
+
+    def add_evaluation(self, run_id: str, result: EvalResult) -> bool:
+        """Record a result; False if ``(run, step, kind, sigma)`` was already recorded."""
+        step, kind, sigma = result.key
+        n = self._write(
+            "INSERT OR IGNORE INTO evaluations (run_id, step, kind, sigma, result_json, recorded_at)"
+            " VALUES (?, ?, ?, ?, ?, ?)",
+            (run_id, step, kind, sigma, json.dumps(result.to_dict()), time.time()),
+        )
+        return n > 0
+
+    def add_skipped(self, run_id: str, steps: Iterable[int]) -> int:
+        """Record checkpoints an evaluator skipped; returns how many were new."""
+        new = 0
+        for step in steps:
+            new += self._write(
+                "INSERT OR IGNORE INTO skipped (run_id, step, recorded_at) VALUES (?, ?, ?)",
+                (run_id, int(step), time.time()),
+            )
+        return new
+
+    # ------------------------------------------------------------------------------- reads
+
+    def _query(self, sql: str, params: Sequence[Any] = ()) -> list[sqlite3.Row]:
+        with self._lock:
+            return self._conn.execute(sql, params).fetchall()
+
+    def get(self, run_id: str) -> RunInfo | None:
+        rows = self._query("SELECT * FROM runs WHERE run_id = ?", (run_id,))
+        return self._run_from_row(rows[0]) if rows else None
+
+    def list(
+        self, states: Sequence[RunState] = (), limit: int = 100, offset: int = 0
+    ) -> tuple[list[RunInfo], bool]:
+        """Runs newest first; returns the page and whether more runs follow it."""
+        where = ""
+        params: list[Any] = []
+        if states:
+            where = f"WHERE state IN ({', '.join('?' for _ in states)})"
+            params = [s.value for s in states]
+        rows = self._query(
+            f"SELECT * FROM runs {where} ORDER BY created_at DESC, run_id DESC LIMIT ? OFFSET ?",
+            [*params, limit + 1, offset],
+        )
+        runs = [self._run_from_row(r) for r in rows[:limit]]
+        return runs, len(rows) > limit
+
+    def evaluations(self, run_id: str) -> list[EvalResult]:
+        """Every recorded result of a run, in (step, kind, sigma) order."""
+        rows = self._query(
+            "SELECT result_json FROM evaluations WHERE run_id = ? ORDER BY step, kind, sigma", (run_id,)
+        )
+        return [EvalResult.from_dict(json.loads(r["result_json"])) for r in rows]
+
+    def skipped(self, run_id: str) -> list[int]:
+        rows = self._query("SELECT step FROM skipped WHERE run_id = ? ORDER BY step", (run_id,))
+        return [int(r["step"]) for r in rows]
+
+    def _latest_evaluations(self, run_id: str) -> tuple[EvalResult, ...]:
+        rows = self._query(
+            "SELECT e.result_json FROM evaluations e JOIN ("
+            "  SELECT kind, sigma, MAX(step) AS step FROM evaluations WHERE run_id = ? GROUP BY kind, sigma"
+            ") m ON e.kind = m.kind AND e.sigma = m.sigma AND e.step = m.step WHERE e.run_id = ?"
+            " ORDER BY e.kind, e.sigma",
+            (run_id, run_id),
+        )
+        return tuple(EvalResult.from_dict(json.loads(r["result_json"])) for r in rows)
+
+    def _run_from_row(self, row: sqlite3.Row) -> RunInfo:
+        return RunInfo(
+            run_id=row["run_id"],
+            state=RunState(row["state"]),
+            spec=TrainingSpec.from_dict(json.loads(row["spec_json"])),
+            step=int(row["step"]),
+            total_steps=int(row["total_steps"]),
+            last_checkpoint_step=int(row["last_checkpoint_step"]),
+            created_at=float(row["created_at"]),
+            updated_at=float(row["updated_at"]),
+            error=row["error"],
+            steps_per_second=float(row["steps_per_second"]),
+            latest_metrics=json.loads(row["latest_metrics_json"]),
+            latest_evaluations=self._latest_evaluations(row["run_id"]),
+            train_config=json.loads(row["train_config_json"]),
+            algo_config=json.loads(row["algo_config_json"]),
+        )

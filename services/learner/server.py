@@ -1,0 +1,133 @@
+"""Assemble and run the learner: gRPC server (Learner, health, reflection), the handler, and
+the Prometheus endpoint.
+
+``serve(...)`` returns a started ``LearnerServer``; ``a2pr learner serve`` calls it and waits.
+Binds 127.0.0.1 unless told otherwise. Port 0 picks a free port (``server.port``).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+from concurrent import futures
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from proto.a2pr.v1 import learner_pb2, learner_pb2_grpc
+from services.learner.handler import LearnerHandler
+from services.learner.servicer import LearnerServicer
+from services.telemetry.prometheus_sink import LearnerMetrics, MetricsServer
+
+log = logging.getLogger(__name__)
+
+SERVICE_NAME = learner_pb2.DESCRIPTOR.services_by_name["Learner"].full_name  # "a2pr.v1.Learner"
+MAX_MESSAGE_BYTES = 4 * 1024 * 1024
+
+
+@dataclass
+class LearnerServer:
+    """A running learner; ``stop()`` shuts everything down (runs become INTERRUPTED)."""
+
+    grpc_server: grpc.Server
+    handler: LearnerHandler
+    health: health.HealthServicer
+    metrics_server: MetricsServer | None
+    host: str
+    port: int
+
+    @property
+    def address(self) -> str:
+        return f"{self.host}:{self.port}"
+
+    @property
+    def metrics_url(self) -> str | None:
+        return self.metrics_server.url if self.metrics_server is not None else None
+
+    def stop(self, grace: float = 2.0) -> None:
+        self.health.enter_graceful_shutdown()
+        self.handler.close()  # stops training threads and ends streams first
+        self.grpc_server.stop(grace).wait()
+        if self.metrics_server is not None:
+            self.metrics_server.close()
+
+    def wait(self, stop_event: threading.Event | None = None) -> None:
+        """Block until the gRPC server terminates (or ``stop_event`` is set)."""
+        if stop_event is None:
+            self.grpc_server.wait_for_termination()
+            return
+        while not stop_event.wait(0.5):
+            if self.grpc_server.wait_for_termination(timeout=0):
+                return
+
+
+def serve(
+    port: int = 50051,
+    root_dir: Path | str = "runs",
+    host: str = "127.0.0.1",
+    metrics_port: int | None = 9101,
+    metrics_host: str | None = None,
+    data_dir: Path | str | None = None,
+    max_active_runs: int = 4,
+    max_workers: int = 32,
+    resume: bool = True,
+    mcap: bool = True,
+    make_missing_datasets: bool = True,
+    trainer_factory: Callable[..., Any] | None = None,
+) -> LearnerServer:
+    """Start the learner on ``host:port`` with runs under ``root_dir``; ``metrics_port=None``
+    disables the Prometheus endpoint (0 picks a free port). Resumes INTERRUPTED runs."""
+    import torch
+
+    torch.set_num_threads(1)  # process-wide: every training thread uses one intra-op thread
+    metrics = LearnerMetrics()
+    handler = LearnerHandler(
+        Path(root_dir),
+        data_dir=Path(data_dir) if data_dir is not None else None,
+        metrics=metrics,
+        max_active_runs=max_active_runs,
+        mcap=mcap,
+        make_missing_datasets=make_missing_datasets,
+        trainer_factory=trainer_factory,
+    )
+    server = grpc.server(
+        futures.ThreadPoolExecutor(max_workers=max_workers, thread_name_prefix="a2pr-grpc"),
+        options=[
+            ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+            ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+        ],
+        maximum_concurrent_rpcs=max_workers * 4,
+    )
+    learner_pb2_grpc.add_LearnerServicer_to_server(LearnerServicer(handler), server)
+    health_servicer = health.HealthServicer(experimental_non_blocking=True)
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    reflection.enable_server_reflection(
+        (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME), server
+    )
+    bound = server.add_insecure_port(f"{host}:{port}")
+    if bound == 0:
+        handler.close()
+        raise OSError(f"cannot listen on {host}:{port}")
+    metrics_server = None
+    if metrics_port is not None:
+        try:
+            metrics_server = MetricsServer(metrics.registry, metrics_host or host, metrics_port)
+        except OSError:
+            handler.close()
+            raise
+    server.start()
+    for name in ("", SERVICE_NAME):
+        health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
+    if resume:
+        resumed = handler.resume_interrupted()
+        if resumed:
+            log.info("resumed %d interrupted run(s): %s", len(resumed), ", ".join(resumed))
+    log.info("learner listening on %s:%d (root %s)", host, bound, handler.root_dir)
+    if metrics_server is not None:
+        log.info("learner metrics at %s", metrics_server.url)
+    return LearnerServer(server, handler, health_servicer, metrics_server, host, bound)

@@ -1,0 +1,112 @@
+"""The ``a2pr.v1.Learner`` gRPC servicer: proto -> handler -> proto, nothing else.
+
+Domain exceptions become status codes here, at the edge: InvalidArgument -> INVALID_ARGUMENT,
+NotFound -> NOT_FOUND, ResourceExhausted -> RESOURCE_EXHAUSTED. A malformed enum or any other
+``ValueError`` from decoding is INVALID_ARGUMENT; anything unexpected is logged and INTERNAL,
+and the server keeps serving.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+from collections.abc import Callable, Iterator
+from typing import Any, TypeVar
+
+import grpc
+
+from proto.a2pr.v1 import learner_pb2, learner_pb2_grpc
+from services.learner import serde
+from services.learner.handler import InvalidArgument, LearnerHandler, NotFound, ResourceExhausted
+
+log = logging.getLogger(__name__)
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+_CODES: tuple[tuple[type[Exception], grpc.StatusCode], ...] = (
+    (InvalidArgument, grpc.StatusCode.INVALID_ARGUMENT),
+    (NotFound, grpc.StatusCode.NOT_FOUND),
+    (ResourceExhausted, grpc.StatusCode.RESOURCE_EXHAUSTED),
+    (ValueError, grpc.StatusCode.INVALID_ARGUMENT),
+)
+
+
+def _abort(context: grpc.ServicerContext, exc: Exception) -> None:
+    for kind, code in _CODES:
+        if isinstance(exc, kind):
+            context.abort(code, str(exc))
+    log.exception("unexpected error in the learner servicer")
+    context.abort(grpc.StatusCode.INTERNAL, f"internal error: {type(exc).__name__}")
+
+
+def _unary(method: F) -> F:
+    @functools.wraps(method)
+    def wrapper(self: Any, request: Any, context: grpc.ServicerContext) -> Any:
+        try:
+            return method(self, request, context)
+        except Exception as exc:  # noqa: BLE001 (mapped to a status code)
+            _abort(context, exc)
+
+    return wrapper  # type: ignore[return-value]
+
+
+def _stream(method: F) -> F:
+    @functools.wraps(method)
+    def wrapper(self: Any, request: Any, context: grpc.ServicerContext) -> Iterator[Any]:
+        try:
+            yield from method(self, request, context)
+        except Exception as exc:  # noqa: BLE001 (mapped to a status code)
+            _abort(context, exc)
+
+    return wrapper  # type: ignore[return-value]
+
+
+class LearnerServicer(learner_pb2_grpc.LearnerServicer):
+    """Adapts ``LearnerHandler`` to gRPC."""
+
+    def __init__(self, handler: LearnerHandler) -> None:
+        self.handler = handler
+
+    @_unary
+    def StartTraining(self, request: learner_pb2.StartTrainingRequest, context: grpc.ServicerContext) -> learner_pb2.Run:
+        if not request.HasField("spec"):
+            raise InvalidArgument("spec", "required")
+        run = self.handler.start_training(serde.training_spec_from_proto(request.spec))
+        return serde.run_to_proto(run)
+
+    @_unary
+    def StopTraining(self, request: learner_pb2.StopTrainingRequest, context: grpc.ServicerContext) -> learner_pb2.Run:
+        return serde.run_to_proto(self.handler.stop_training(request.run_id))
+
+    @_unary
+    def GetRun(self, request: learner_pb2.GetRunRequest, context: grpc.ServicerContext) -> learner_pb2.Run:
+        return serde.run_to_proto(self.handler.get_run(request.run_id))
+
+    @_unary
+    def ListRuns(self, request: learner_pb2.ListRunsRequest, context: grpc.ServicerContext) -> learner_pb2.ListRunsResponse:
+        states = [serde.run_state_from_proto(s, f"states[{i}]") for i, s in enumerate(request.states)]
+        runs, token = self.handler.list_runs(states, request.page_size, request.page_token)
+        return learner_pb2.ListRunsResponse(runs=[serde.run_to_proto(r) for r in runs], next_page_token=token)
+
+    @_stream
+    def WatchRun(self, request: learner_pb2.WatchRunRequest, context: grpc.ServicerContext) -> Iterator[learner_pb2.RunEvent]:
+        for event in self.handler.watch_run(request.run_id, request.include_history, context.is_active):
+            yield serde.run_event_to_proto(event)
+
+    @_stream
+    def StreamCheckpoints(
+        self, request: learner_pb2.StreamCheckpointsRequest, context: grpc.ServicerContext
+    ) -> Iterator[learner_pb2.CheckpointChunk]:
+        chunks = self.handler.stream_checkpoints(
+            request.run_id, request.from_step, request.existing_only, request.latest_only, context.is_active
+        )
+        for chunk in chunks:
+            yield serde.checkpoint_chunk_to_proto(chunk)
+
+    @_unary
+    def ReportEvaluation(
+        self, request: learner_pb2.ReportEvaluationRequest, context: grpc.ServicerContext
+    ) -> learner_pb2.ReportEvaluationResponse:
+        results = [serde.eval_result_from_proto(r, f"results[{i}]") for i, r in enumerate(request.results)]
+        recorded, duplicates = self.handler.report_evaluation(request.run_id, results, list(request.skipped_steps))
+        return learner_pb2.ReportEvaluationResponse(recorded=recorded, duplicates=duplicates)

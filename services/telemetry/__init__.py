@@ -1,0 +1,1 @@
+"""Telemetry sinks for training runs: MCAP files, Prometheus metrics, and a no-op sink."""

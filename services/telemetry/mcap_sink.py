@@ -1,0 +1,105 @@
+"""MCAP telemetry: one file per run (per learner session: a resumed run starts a new segment).
+
+Messages are the project's own protobuf records (``proto/a2pr/v1/telemetry.proto``), with
+their schemas registered under their full names by mcap-protobuf-support, so Foxglove and
+the ``mcap`` reader decode them without a2pr installed. Topics: ``/run/config``,
+``/train/metrics``, ``/checkpoints``, ``/eval/returns``, ``/eval/value``, ``/eval/noisy``.
+The file is chunked (zstd) and flushed at every checkpoint and at most every
+``flush_seconds``, so a learner that dies loses at most that much; ``close`` writes the
+summary and footer.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from mcap_protobuf.writer import Writer
+
+from services.learner import serde
+from services.records import CheckpointInfo, EvalKind, EvalResult, RunInfo, TrainingProgress
+
+TOPIC_CONFIG = "/run/config"
+TOPIC_METRICS = "/train/metrics"
+TOPIC_CHECKPOINTS = "/checkpoints"
+EVAL_TOPICS: dict[EvalKind, str] = {
+    EvalKind.RETURNS: "/eval/returns",
+    EvalKind.VALUE: "/eval/value",
+    EvalKind.NOISY: "/eval/noisy",
+}
+SEGMENT_PATTERN = "telemetry-*.mcap"
+
+
+def segment_paths(run_dir: Path) -> list[Path]:
+    """A run's MCAP segments in the order they were written."""
+    return sorted(Path(run_dir).glob(SEGMENT_PATTERN))
+
+
+def next_segment_path(run_dir: Path) -> Path:
+    existing = segment_paths(run_dir)
+    index = int(existing[-1].stem.split("-")[-1]) + 1 if existing else 0
+    return Path(run_dir) / f"telemetry-{index:03d}.mcap"
+
+
+class McapSink:
+    """Writes one run's telemetry to ``run_dir/telemetry-NNN.mcap`` (a new segment per session)."""
+
+    def __init__(
+        self,
+        run_dir: Path,
+        run: RunInfo,
+        chunk_size: int = 256 * 1024,
+        flush_seconds: float = 10.0,
+    ) -> None:
+        self.path = next_segment_path(run_dir)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+        self._writer = Writer(self._file, chunk_size=chunk_size)
+        self._writer.add_metadata("a2pr.run", {"run_id": run.run_id, "segment": self.path.name})
+        self._lock = threading.Lock()
+        self._flush_seconds = flush_seconds
+        self._last_flush = time.monotonic()
+        self._closed = False
+        self._write(TOPIC_CONFIG, serde.run_config_to_proto(run), time.time())
+        self._flush()
+
+    def _write(self, topic: str, message: object, at: float) -> None:
+        ns = int(at * 1e9)
+        with self._lock:
+            if self._closed:
+                return
+            self._writer.write_message(topic, message, log_time=ns, publish_time=ns)
+            if time.monotonic() - self._last_flush > self._flush_seconds:
+                self._flush_locked()
+
+    def _flush_locked(self) -> None:
+        self._writer._writer.flush()  # finishes the open chunk and flushes the file
+        self._last_flush = time.monotonic()
+
+    def _flush(self) -> None:
+        with self._lock:
+            if not self._closed:
+                self._flush_locked()
+
+    def on_metrics(self, progress: TrainingProgress) -> None:
+        self._write(TOPIC_METRICS, serde.training_progress_to_proto(progress), progress.time)
+
+    def on_checkpoint(self, info: CheckpointInfo) -> None:
+        self._write(TOPIC_CHECKPOINTS, serde.checkpoint_info_to_proto(info), info.written_at)
+        self._flush()
+
+    def on_eval(self, result: EvalResult) -> None:
+        self._write(EVAL_TOPICS[result.kind], serde.eval_result_to_proto(result), result.finished_at or time.time())
+
+    def on_skipped(self, steps: Sequence[int]) -> None:
+        pass  # recorded in the registry; the MCAP file holds what was evaluated
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._writer.finish()
+            self._file.close()
