@@ -1,0 +1,336 @@
+"""The behavior-policy zoo: SAC trained online, snapshots shipped as safetensors actors.
+
+``train`` runs stable-baselines3 SAC on one environment with one torch thread, saving every
+``snapshot_every`` steps the actor's weights and a short deterministic evaluation into a work
+directory, together with a resumable SB3 checkpoint (model and replay buffer). ``finalize``
+picks the D4RL levels from the snapshots:
+
+- ``expert``: the best snapshot (100-episode mean of the best few by the short evaluation);
+- ``medium``: the snapshot before expert whose return is closest to a third of expert's;
+- the medium-replay chain: uniform random actions for SAC's warm-up, then every snapshot up
+  to medium, each one standing for the ``snapshot_every`` steps of replay it collected;
+
+and copies those actors with a ``manifest.json`` (returns, hashes, the command) into the
+package (``a2pr_core/data/factory/zoo/<env>/``). Loading them needs neither SB3 nor pickle.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from a2pr_core.data.factory.collect import evaluate
+from a2pr_core.data.factory.policies import SACPolicy, UniformPolicy, load_sac_actor
+from a2pr_core.data.paths import atomic_path
+from a2pr_core.envs.tasks import ENVIRONMENTS, make_env
+
+logger = logging.getLogger(__name__)
+
+ZOO_ROOT = Path(__file__).resolve().parent / "zoo"
+ZOO_ENVS = ("hopper", "halfcheetah", "walker2d", "ant")
+MANIFEST_VERSION = 1
+
+# SB3 SAC hyperparameters (the library's defaults except the warm-up and buffer size).
+SAC_HYPERPARAMETERS: dict[str, float | int] = {
+    "learning_rate": 3e-4,
+    "buffer_size": 300_000,
+    "learning_starts": 5_000,
+    "batch_size": 256,
+    "tau": 0.005,
+    "gamma": 0.99,
+    "train_freq": 1,
+    "gradient_steps": 1,
+}
+
+
+class ZooPolicyMissing(ValueError):
+    """A dataset needs a zoo policy that has not been trained (or shipped) yet."""
+
+
+def work_dir(env: str) -> Path:
+    """Training state of ``env`` (``$A2PR_ZOO_WORK_DIR/<env>``, default ``~/.cache/a2pr/zoo-work``)."""
+    root = os.environ.get("A2PR_ZOO_WORK_DIR") or os.path.join(
+        os.path.expanduser("~"), ".cache", "a2pr", "zoo-work"
+    )
+    return Path(root) / env
+
+
+def train_command(env: str) -> str:
+    return f"a2pr zoo train {env}"
+
+
+def _check_env(env: str) -> str:
+    if env not in ZOO_ENVS:
+        raise ValueError(f"env: unknown zoo environment {env!r}; expected one of {list(ZOO_ENVS)}")
+    return ENVIRONMENTS[env].env_id
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _write_json(path: Path, payload: dict) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(payload, indent=2, sort_keys=False) + "\n")
+
+
+def _snapshot_name(step: int) -> str:
+    return f"step_{step:07d}.safetensors"
+
+
+def _sb3_actor_policy(model, env_id: str) -> SACPolicy:  # type: ignore[no-untyped-def]
+    """The SB3 model's current actor as an a2pr batched policy (a copy of its weights)."""
+    from a2pr_core.data.factory.policies import SACActor
+
+    state = {k: v.detach().cpu().clone() for k, v in model.actor.state_dict().items()}
+    hidden = tuple(int(state[k].shape[0]) for k in sorted(state) if k.startswith("latent_pi") and k.endswith("weight"))
+    actor = SACActor(int(state["latent_pi.0.weight"].shape[1]), int(state["mu.weight"].shape[0]), hidden)
+    actor.load_state_dict(state)
+    actor.eval()
+    space = model.action_space
+    return SACPolicy(actor, np.asarray(space.low, np.float64), np.asarray(space.high, np.float64))
+
+
+def train(
+    env: str,
+    *,
+    steps: int = 150_000,
+    resume: bool = False,
+    seed: int = 0,
+    snapshot_every: int = 5_000,
+    eval_episodes: int = 10,
+    progress: bool = True,
+    command: str | None = None,
+) -> Path:
+    """Train SAC on ``env`` for ``steps`` env steps in total, then ``finalize``; returns the zoo dir.
+
+    With ``resume`` an interrupted (or shorter) run continues from its last checkpoint.
+    """
+    import torch
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm import tqdm
+
+    torch.set_num_threads(1)
+    env_id = _check_env(env)
+    if steps <= 0 or steps % snapshot_every:
+        raise ValueError(f"steps: expected a positive multiple of {snapshot_every}, got {steps}")
+    wd = work_dir(env)
+    snap_dir = wd / "snapshots"
+    snap_dir.mkdir(parents=True, exist_ok=True)
+    evals_path = wd / "evals.json"
+    model_path = wd / "model.zip"
+    buffer_path = wd / "replay_buffer.pkl"
+    gym_env = make_env(env_id)
+
+    state: dict = {"env": env, "env_id": env_id, "seed": seed, "snapshot_every": snapshot_every,
+                   "hyperparameters": SAC_HYPERPARAMETERS, "snapshots": [], "train_seconds": 0.0,
+                   "commands": []}
+    if resume and model_path.exists() and evals_path.exists():
+        model = SAC.load(model_path, env=gym_env, device="cpu")
+        model.load_replay_buffer(buffer_path)
+        state = json.loads(evals_path.read_text())
+        state["snapshots"] = [s for s in state["snapshots"] if s["step"] <= model.num_timesteps]
+        logger.info("resuming %s from step %d", env, model.num_timesteps)
+    else:
+        if model_path.exists() and not resume:
+            logger.info("starting %s from scratch (pass --resume to continue the saved run)", env)
+        model = SAC("MlpPolicy", gym_env, seed=seed, device="cpu", verbose=0, **SAC_HYPERPARAMETERS)
+    state["commands"].append(command or f"{train_command(env)} --steps {steps}")
+    start_step = int(model.num_timesteps)
+
+    class _Snapshots(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.bar = tqdm(total=steps, initial=start_step, desc=f"zoo {env}", unit="step",
+                            disable=not progress)
+            self.t0 = time.monotonic()
+            self.seconds0 = float(state["train_seconds"])
+
+        def _on_step(self) -> bool:
+            self.bar.update(1)
+            step = int(self.num_timesteps)
+            if step % snapshot_every:
+                return True
+            from safetensors.torch import save_file
+
+            policy = _sb3_actor_policy(self.model, env_id)
+            name = _snapshot_name(step)
+            with atomic_path(snap_dir / name) as tmp:
+                save_file({k: v.contiguous() for k, v in policy.actor.state_dict().items()}, str(tmp))
+            returns = evaluate(lambda: make_env(env_id), policy, eval_episodes, seed=10_000 + step)
+            entry = {"step": step, "file": name, "eval_episodes": eval_episodes,
+                     "return_mean": float(returns.mean()), "return_std": float(returns.std())}
+            state["snapshots"] = [s for s in state["snapshots"] if s["step"] != step] + [entry]
+            self.bar.set_postfix(ret=f"{entry['return_mean']:.0f}")
+            self.model.save(model_path)
+            self.model.save_replay_buffer(buffer_path)
+            state["train_seconds"] = self.seconds0 + time.monotonic() - self.t0
+            state["trained_steps"] = step
+            _write_json(evals_path, state)
+            logger.info("%s step %d: return %.1f +- %.1f", env, step, entry["return_mean"], entry["return_std"])
+            return True
+
+    remaining = steps - start_step
+    if remaining > 0:
+        callback = _Snapshots()
+        try:
+            model.learn(total_timesteps=remaining, callback=callback, reset_num_timesteps=False)
+        finally:
+            callback.bar.close()
+    gym_env.close()
+    return finalize(env)
+
+
+@dataclass(frozen=True)
+class _Scored:
+    step: int
+    file: str
+    mean: float
+    std: float
+
+
+def _eval100(env_id: str, weights: Path, step: int, episodes: int) -> _Scored:
+    actor = load_sac_actor(weights)
+    space = make_env(env_id).action_space
+    policy = SACPolicy(actor, np.asarray(space.low, np.float64), np.asarray(space.high, np.float64))
+    returns = evaluate(lambda: make_env(env_id), policy, episodes, seed=20_000 + step)
+    return _Scored(step, weights.name, float(returns.mean()), float(returns.std()))
+
+
+def finalize(env: str, *, episodes: int = 100, candidates: int = 3, out_root: Path | None = None) -> Path:
+    """Pick expert, medium and the medium-replay chain from the run's snapshots; ship them."""
+    import torch
+
+    torch.set_num_threads(1)
+    env_id = _check_env(env)
+    wd = work_dir(env)
+    state = json.loads((wd / "evals.json").read_text())
+    snaps = sorted(state["snapshots"], key=lambda s: s["step"])
+    if not snaps:
+        raise ZooPolicyMissing(f"{env}: the run in {wd} has no snapshot yet; run `{train_command(env)}`")
+    snap_dir = wd / "snapshots"
+
+    best = sorted(snaps, key=lambda s: -s["return_mean"])[:candidates]
+    scored = [_eval100(env_id, snap_dir / s["file"], s["step"], episodes) for s in best]
+    expert = max(scored, key=lambda s: s.mean)
+    target = expert.mean / 3.0
+    before = [s for s in snaps if s["step"] < expert.step] or snaps
+    near = sorted(before, key=lambda s: abs(s["return_mean"] - target))[:candidates]
+    scored_medium = [_eval100(env_id, snap_dir / s["file"], s["step"], episodes) for s in near]
+    medium = min(scored_medium, key=lambda s: abs(s.mean - target))
+    chain = [s for s in snaps if s["step"] <= medium.step]
+
+    out = (out_root or ZOO_ROOT) / env
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    shipped = {s["file"] for s in chain} | {expert.file}
+    for name in sorted(shipped):
+        shutil.copyfile(snap_dir / name, out / name)
+    # Random-policy reference on the same evaluation protocol.
+    space = make_env(env_id).action_space
+    random_returns = evaluate(lambda: make_env(env_id),
+                              UniformPolicy(np.asarray(space.low, np.float64), np.asarray(space.high, np.float64)),
+                              episodes, seed=30_000)
+    import stable_baselines3
+
+    manifest = {
+        "manifest_version": MANIFEST_VERSION,
+        "env": env,
+        "env_id": env_id,
+        "algo": f"SAC (stable-baselines3 {stable_baselines3.__version__}), 1 torch thread",
+        "hyperparameters": state["hyperparameters"],
+        "seed": state["seed"],
+        "trained_steps": max(s["step"] for s in snaps),
+        "train_seconds": round(float(state["train_seconds"]), 1),
+        "snapshot_every": state["snapshot_every"],
+        "commands": state["commands"],
+        "evaluation": f"deterministic actor (tanh of the mean), {episodes} episodes; "
+                      f"snapshots: {snaps[0]['eval_episodes']} episodes",
+        "random": {"return_mean": float(random_returns.mean()), "return_std": float(random_returns.std()),
+                   "episodes": episodes},
+        "expert": {"step": expert.step, "file": expert.file, "return_mean": expert.mean,
+                   "return_std": expert.std, "episodes": episodes},
+        "medium": {"step": medium.step, "file": medium.file, "return_mean": medium.mean,
+                   "return_std": medium.std, "episodes": episodes, "target": target},
+        "medium_replay_chain": {
+            "warmup_steps": int(state["hyperparameters"]["learning_starts"]),
+            "files": [s["file"] for s in chain],
+            "note": "uniform random actions for the warm-up, then each snapshot for the "
+                    "snapshot_every steps that followed it, sampled with SAC's exploration noise",
+        },
+        "snapshots": snaps,
+        "sha256": {name: _sha256(out / name) for name in sorted(shipped)},
+    }
+    _write_json(out / "manifest.json", manifest)
+    logger.info("%s: expert step %d return %.1f; medium step %d return %.1f", env, expert.step,
+                expert.mean, medium.step, medium.mean)
+    return out
+
+
+def load_manifest(env: str, root: Path | None = None) -> dict:
+    """The shipped manifest of ``env``; ZooPolicyMissing (with the command to train it) if none."""
+    _check_env(env)
+    path = (root or ZOO_ROOT) / env / "manifest.json"
+    if not path.exists():
+        raise ZooPolicyMissing(
+            f"{env}: no zoo policy trained yet ({path} is missing); train one with "
+            f"`{train_command(env)}` (about 30 min of one CPU core for 150k steps)"
+        )
+    return json.loads(path.read_text())
+
+
+def zoo_policy(env: str, level: str, *, stochastic: bool, root: Path | None = None) -> SACPolicy:
+    """The ``expert`` or ``medium`` actor of ``env``, checked against the manifest's hash."""
+    if level not in ("expert", "medium"):
+        raise ValueError(f"level: expected 'expert' or 'medium', got {level!r}")
+    manifest = load_manifest(env, root)
+    return _policy_file(env, manifest, manifest[level]["file"], stochastic, root)
+
+
+def _policy_file(env: str, manifest: dict, name: str, stochastic: bool, root: Path | None) -> SACPolicy:
+    path = (root or ZOO_ROOT) / env / name
+    if not path.exists():
+        raise ZooPolicyMissing(f"{env}: zoo file {path} is missing; retrain with `{train_command(env)}`")
+    digest = _sha256(path)
+    if digest != manifest["sha256"].get(name):
+        raise ValueError(f"{path}: sha256 {digest} does not match the manifest; retrain or restore it")
+    space = make_env(manifest["env_id"]).action_space
+    return SACPolicy(load_sac_actor(path), np.asarray(space.low, np.float64),
+                     np.asarray(space.high, np.float64), stochastic=stochastic)
+
+
+def replay_chain(env: str, root: Path | None = None) -> list[tuple[str, UniformPolicy | SACPolicy]]:
+    """The medium-replay chain: ``("random", uniform)`` then each snapshot up to medium (stochastic)."""
+    manifest = load_manifest(env, root)
+    space = make_env(manifest["env_id"]).action_space
+    chain: list[tuple[str, UniformPolicy | SACPolicy]] = [
+        ("random", UniformPolicy(np.asarray(space.low, np.float64), np.asarray(space.high, np.float64)))
+    ]
+    for name in manifest["medium_replay_chain"]["files"]:
+        chain.append((name, _policy_file(env, manifest, name, True, root)))
+    return chain
+
+
+def list_zoo(root: Path | None = None) -> list[dict]:
+    """One summary row per zoo environment (trained or not)."""
+    rows = []
+    for env in ZOO_ENVS:
+        try:
+            m = load_manifest(env, root)
+        except ZooPolicyMissing:
+            rows.append({"env": env, "trained": False, "command": train_command(env)})
+            continue
+        rows.append({"env": env, "trained": True, "steps": m["trained_steps"],
+                     "expert": m["expert"], "medium": m["medium"], "random": m["random"],
+                     "chain": len(m["medium_replay_chain"]["files"])})
+    return rows

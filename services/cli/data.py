@@ -1,0 +1,158 @@
+"""``a2pr data``: make, list, inspect and draw the D4RL-style datasets."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("data", help="make, list, inspect and plot datasets")
+    sub = parser.add_subparsers(dest="data_command", metavar="DATA_COMMAND")
+
+    make = sub.add_parser("make", help="make dataset NAME (reused from the cache unless --force)")
+    make.add_argument("name", help="e.g. hopper-medium-replay, walker2d-mixed, maze (see `a2pr data list`)")
+    make.add_argument("--size", type=int, default=None, help="transitions (default: the dataset's D4RL size)")
+    make.add_argument("--seed", type=int, default=0)
+    make.add_argument("--force", action="store_true", help="regenerate even if cached")
+    make.add_argument("--format", dest="fmt", choices=("hdf5", "minari"), default="hdf5")
+    make.add_argument("--data-dir", type=Path, default=None, help="default: $A2PR_DATA_DIR or ~/.cache/a2pr/datasets")
+    make.add_argument("--no-progress", action="store_true")
+    make.set_defaults(func=_make)
+
+    ls = sub.add_parser("list", help="the datasets the factory can make, and which are cached")
+    ls.add_argument("--data-dir", type=Path, default=None)
+    ls.set_defaults(func=_list)
+
+    info = sub.add_parser("info", help="keys, shapes and metadata of a dataset (name or path)")
+    info.add_argument("name_or_path")
+    info.add_argument("--size", type=int, default=None)
+    info.add_argument("--seed", type=int, default=0)
+    info.add_argument("--data-dir", type=Path, default=None)
+    info.add_argument("--json", action="store_true", help="print the metadata as JSON")
+    info.set_defaults(func=_info)
+
+    plot = sub.add_parser("plot", help="draw a dataset (only `maze` for now) to a PNG")
+    plot.add_argument("name", choices=("maze",))
+    plot.add_argument("--out", type=Path, default=Path("maze.png"))
+    plot.add_argument("--size", type=int, default=None)
+    plot.add_argument("--seed", type=int, default=0)
+    plot.add_argument("--data-dir", type=Path, default=None)
+    plot.set_defaults(func=_plot)
+    parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
+
+
+def _make(args: argparse.Namespace) -> int:
+    import os
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(1)
+    from a2pr_core.data.factory.catalog import dataset_path, make_dataset, read_metadata
+
+    try:
+        existed = dataset_path(args.name, args.data_dir, args.fmt, size=args.size, seed=args.seed).exists()
+        path = make_dataset(args.name, size=args.size, seed=args.seed, data_dir=args.data_dir,
+                            force=args.force, fmt=args.fmt, progress=not args.no_progress,
+                            command="a2pr " + shlex.join(sys.argv[1:]) if sys.argv[1:] else None)
+    except (ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if existed and not args.force:
+        print(f"{path} (cached; --force regenerates it)")
+        return 0
+    meta = read_metadata(path) if args.fmt == "hdf5" else json.loads((path / "a2pr_metadata.json").read_text())
+    _print_summary(path, meta)
+    return 0
+
+
+def _print_summary(path: Path, meta: dict) -> None:
+    r = meta.get("episode_returns", {})
+    score = meta.get("normalized_score")
+    print(f"{path}")
+    print(f"  task {meta.get('task')}  env {meta.get('env_id')}  size {meta.get('size')}  seed {meta.get('seed')}")
+    print(f"  policy: {meta.get('policy')}")
+    if r.get("count"):
+        print(f"  episode return {r['mean']:.2f} +- {r['std']:.2f} over {r['count']} episodes"
+              + (f"; normalized score {score:.1f}" if score is not None else ""))
+    if "generation_seconds" in meta:
+        print(f"  generated in {meta['generation_seconds']:.1f} s ({meta['transitions_per_second']:.0f} transitions/s)")
+    if path.is_file():
+        print(f"  {path.stat().st_size / 2**20:.1f} MiB on disk")
+    if "maze" in meta:
+        m = meta["maze"]
+        fmt = lambda xs: " / ".join(f"{100 * x:.1f}%" for x in xs)  # noqa: E731
+        print(f"  goals {m['goals']}: by transitions {fmt(m['shares_by_transitions'])}, "
+              f"by trajectories {fmt(m['shares_by_trajectories'])} of {m['trajectories']} trajectories")
+
+
+def _list(args: argparse.Namespace) -> int:
+    from a2pr_core.data.factory import zoo
+    from a2pr_core.data.factory.catalog import dataset_path, list_datasets
+
+    trained = {row["env"] for row in zoo.list_zoo() if row["trained"]}
+    for info in list_datasets():
+        env = info.name.split("-", 1)[0]
+        cached = dataset_path(info.name, args.data_dir).exists()
+        needs = "" if info.kind in ("random", "maze") or env in trained else f"  [needs `a2pr zoo train {env}`]"
+        print(f"{info.name:<28} {info.env_id:<24} {info.default_size:>9}  {'cached' if cached else '      '}  "
+              f"{info.description}{needs}")
+    return 0
+
+
+def _resolve(args: argparse.Namespace) -> Path | None:
+    p = Path(args.name_or_path)
+    if p.exists():
+        return p
+    from a2pr_core.data.factory.catalog import dataset_path
+
+    for fmt in ("hdf5", "minari"):
+        candidate = dataset_path(args.name_or_path, args.data_dir, fmt, size=args.size, seed=args.seed)
+        if candidate.exists():
+            return candidate
+    return None
+
+
+def _info(args: argparse.Namespace) -> int:
+    from a2pr_core.data.factory.catalog import dataset_info, read_metadata
+
+    try:
+        path = _resolve(args)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if path is None:
+        info = dataset_info(args.name_or_path)
+        print(f"{info.name}: {info.description} ({info.env_id}, default size {info.default_size}); "
+              f"not made yet: run `a2pr data make {info.name}`")
+        return 1
+    meta = read_metadata(path) if path.is_file() else json.loads((path / "a2pr_metadata.json").read_text())
+    if args.json:
+        print(json.dumps(meta, indent=2))
+        return 0
+    _print_summary(path, meta)
+    if path.is_file():
+        import h5py
+
+        with h5py.File(path, "r") as fh:
+            fh.visititems(lambda name, obj: print(f"  {name:<20} {obj.shape} {obj.dtype}")
+                          if isinstance(obj, h5py.Dataset) else None)
+    return 0
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from a2pr_core.data.factory.catalog import make_dataset
+    from a2pr_core.data.factory.plot import plot_maze_dataset
+
+    try:
+        path = make_dataset(args.name, size=args.size, seed=args.seed, data_dir=args.data_dir, progress=False)
+        out = plot_maze_dataset(path, args.out)
+    except (ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(out)
+    return 0

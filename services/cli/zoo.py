@@ -1,0 +1,90 @@
+"""``a2pr zoo``: train and list the behavior policies the datasets are collected with."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("zoo", help="behavior-policy zoo (SAC) for the D4RL-style datasets")
+    sub = parser.add_subparsers(dest="zoo_command", metavar="ZOO_COMMAND")
+
+    train = sub.add_parser("train", help="train SAC on ENV and ship expert, medium and the replay chain")
+    train.add_argument("env", help="hopper, halfcheetah, walker2d or ant")
+    train.add_argument("--steps", type=int, default=150_000, help="total env steps (default: 150000)")
+    train.add_argument("--resume", action="store_true", help="continue the saved run of ENV")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--snapshot-every", type=int, default=5_000)
+    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    train.set_defaults(func=_train)
+
+    finalize = sub.add_parser("finalize", help="re-pick expert/medium from ENV's saved snapshots")
+    finalize.add_argument("env")
+    finalize.set_defaults(func=_finalize)
+
+    ls = sub.add_parser("list", help="the zoo's policies and their returns")
+    ls.add_argument("--json", action="store_true")
+    ls.set_defaults(func=_list)
+    parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
+
+
+def _command_line() -> str:
+    return "a2pr " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else "a2pr zoo train"
+
+
+def _train(args: argparse.Namespace) -> int:
+    import os
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from a2pr_core.data.factory import zoo
+
+    try:
+        out = zoo.train(args.env, steps=args.steps, resume=args.resume, seed=args.seed,
+                        snapshot_every=args.snapshot_every, progress=not args.no_progress,
+                        command=_command_line())
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    _print_env(zoo.load_manifest(args.env))
+    print(f"zoo written to {out}")
+    return 0
+
+
+def _finalize(args: argparse.Namespace) -> int:
+    from a2pr_core.data.factory import zoo
+
+    try:
+        zoo.finalize(args.env)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    _print_env(zoo.load_manifest(args.env))
+    return 0
+
+
+def _print_env(m: dict) -> None:
+    for level in ("expert", "medium", "random"):
+        r = m[level]
+        where = f" (step {r['step']})" if "step" in r else ""
+        print(f"{m['env']:<12} {level:<7}{where}: return {r['return_mean']:.1f} +- {r['return_std']:.1f} "
+              f"over {r['episodes']} episodes")
+
+
+def _list(args: argparse.Namespace) -> int:
+    from a2pr_core.data.factory import zoo
+
+    rows = zoo.list_zoo()
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    for row in rows:
+        if not row["trained"]:
+            print(f"{row['env']:<12} not trained; run `{row['command']}`")
+            continue
+        e, m = row["expert"], row["medium"]
+        print(f"{row['env']:<12} {row['steps']:>7} steps  expert {e['return_mean']:8.1f} +- {e['return_std']:6.1f}"
+              f"  medium {m['return_mean']:8.1f} +- {m['return_std']:6.1f}  chain {row['chain']} snapshots")
+    return 0

@@ -1,0 +1,58 @@
+"""The maze dataset's goal shares (by transitions and by trajectories) and reference scores."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from a2pr_core.data.factory.maze_data import MAZE_SHARES, collect_maze, maze_reference_scores
+from a2pr_core.envs.maze import DEFAULT_GOALS
+
+
+@pytest.fixture(scope="module")
+def maze_100k():  # noqa: ANN201
+    return collect_maze(100_000, seed=0, progress=False)
+
+
+def _episode_ends(d: dict[str, np.ndarray]) -> np.ndarray:
+    return np.flatnonzero(d["terminals"] | d["timeouts"])
+
+
+def test_shares_by_transitions_are_5_45_50(maze_100k) -> None:  # noqa: ANN001
+    transitions, stats = maze_100k
+    d = transitions.data
+    assert len(transitions) == 100_000
+    goals = np.asarray(DEFAULT_GOALS)
+    # Recount from the arrays: each transition belongs to the goal its episode ends nearest to.
+    ends = _episode_ends(d)
+    starts = np.r_[0, ends[:-1] + 1]
+    final_goal = np.argmin(np.linalg.norm(d["next_observations"][ends, None, :2] - goals[None], axis=2), axis=1)
+    lengths = ends - starts + 1
+    by_transitions = np.bincount(final_goal, weights=lengths, minlength=3) / lengths.sum()
+    np.testing.assert_allclose(by_transitions, MAZE_SHARES, atol=0.005)
+    np.testing.assert_allclose(stats["shares_by_transitions"], MAZE_SHARES, atol=0.002)
+    assert stats["reached_goal_rate"] > 0.97
+
+
+def test_shares_by_trajectories_are_close_to_5_45_50(maze_100k) -> None:  # noqa: ANN001
+    transitions, stats = maze_100k
+    goals_of = np.asarray(stats["episode_goals"])
+    by_trajectories = np.bincount(goals_of, minlength=3) / goals_of.size
+    np.testing.assert_allclose(by_trajectories, stats["shares_by_trajectories"])
+    # The reward-4 goal is the furthest, so its (longer) episodes are a little fewer than 5%.
+    np.testing.assert_allclose(by_trajectories, MAZE_SHARES, atol=0.01)
+    assert by_trajectories[0] < MAZE_SHARES[0]
+    assert stats["trajectories"] == goals_of.size == len(_episode_ends(transitions.data))
+
+
+def test_rewards_match_the_goal_reached(maze_100k) -> None:  # noqa: ANN001
+    transitions, _ = maze_100k
+    d = transitions.data
+    assert set(np.unique(d["rewards"])) <= {0.0, 1.0, 2.0, 4.0}
+    np.testing.assert_array_equal(d["rewards"] > 0, d["terminals"])
+
+
+def test_reference_scores() -> None:
+    ref = maze_reference_scores(episodes=20)
+    assert ref["best_goal"] == 4.0
+    assert 0.0 <= ref["random"] < 0.5

@@ -1,0 +1,87 @@
+"""The zoo's SB3-free actor and the shipped manifests."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from a2pr_core.data.factory import zoo
+from a2pr_core.data.factory.collect import evaluate
+from a2pr_core.data.factory.policies import SACPolicy, UniformPolicy, load_sac_actor
+from a2pr_core.envs.tasks import make_env
+
+def trained_envs() -> list[str]:
+    return [row["env"] for row in zoo.list_zoo() if row["trained"]]
+
+
+needs_hopper_zoo = pytest.mark.skipif(
+    "hopper" not in trained_envs(), reason="the shipped hopper zoo is missing (a2pr zoo train hopper)"
+)
+
+
+def test_actor_mirrors_sb3(tmp_path: Path) -> None:
+    from stable_baselines3 import SAC
+
+    model = SAC("MlpPolicy", "Pendulum-v1", device="cpu", seed=0, learning_starts=0)
+    path = tmp_path / "actor.safetensors"
+    save_file({k: v.contiguous() for k, v in model.actor.state_dict().items()}, str(path))
+    actor = load_sac_actor(path)
+    low, high = model.action_space.low.astype(np.float64), model.action_space.high.astype(np.float64)
+    policy = SACPolicy(actor, low, high)
+    obs = np.random.default_rng(0).normal(size=(5, 3)).astype(np.float32)
+    expected, _ = model.predict(obs, deterministic=True)
+    np.testing.assert_allclose(policy(obs, np.random.default_rng(0)), expected, atol=1e-5)
+    with torch.no_grad():
+        mean, log_std = actor(torch.as_tensor(obs))
+        sb3_mean, sb3_log_std, _ = model.actor.get_action_dist_params(torch.as_tensor(obs))
+    torch.testing.assert_close(mean, sb3_mean)
+    torch.testing.assert_close(log_std, sb3_log_std)
+
+
+def test_stochastic_policy_draws_its_noise_from_the_generator(tmp_path: Path) -> None:
+    from stable_baselines3 import SAC
+
+    model = SAC("MlpPolicy", "Pendulum-v1", device="cpu", seed=0)
+    path = tmp_path / "actor.safetensors"
+    save_file({k: v.contiguous() for k, v in model.actor.state_dict().items()}, str(path))
+    policy = SACPolicy(load_sac_actor(path), np.array([-2.0]), np.array([2.0]), stochastic=True)
+    obs = np.zeros((4, 3), np.float32)
+    a, b = policy(obs, np.random.default_rng(1)), policy(obs, np.random.default_rng(1))
+    np.testing.assert_array_equal(a, b)
+    assert np.all(np.abs(a) <= 2.0) and not np.allclose(a, policy(obs, np.random.default_rng(2)))
+
+
+def test_evaluate_is_deterministic_and_counts_episodes() -> None:
+    env_fn = lambda: make_env("Hopper-v5")  # noqa: E731
+    policy = UniformPolicy(-np.ones(3), np.ones(3))
+    a = evaluate(env_fn, policy, 7, seed=0, num_envs=3)
+    b = evaluate(env_fn, policy, 7, seed=0, num_envs=3)
+    assert a.shape == (7,) and np.array_equal(a, b)
+
+
+def test_unknown_zoo_env() -> None:
+    with pytest.raises(ValueError, match="hopper"):
+        zoo.load_manifest("humanoid")
+
+
+@pytest.mark.parametrize("env", trained_envs() or ["<none trained>"])
+def test_shipped_manifest_is_consistent(env: str) -> None:
+    if env == "<none trained>":
+        pytest.skip("no zoo trained yet")
+    m = zoo.load_manifest(env)
+    d = zoo.ZOO_ROOT / env
+    for name, digest in m["sha256"].items():
+        assert hashlib.sha256((d / name).read_bytes()).hexdigest() == digest
+    assert m["expert"]["episodes"] == 100 and m["medium"]["episodes"] == 100
+    assert m["expert"]["return_mean"] > m["medium"]["return_mean"] > m["random"]["return_mean"]
+    assert m["medium"]["step"] < m["expert"]["step"]
+    assert m["medium"]["file"] in m["medium_replay_chain"]["files"]
+    assert all(f in m["sha256"] for f in m["medium_replay_chain"]["files"])
+    assert m["commands"] and m["commands"][0].startswith("a2pr zoo train")
+    chain = zoo.replay_chain(env)
+    assert chain[0][0] == "random" and len(chain) == 1 + len(m["medium_replay_chain"]["files"])
