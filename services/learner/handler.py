@@ -359,7 +359,7 @@ class LearnerHandler:
                 cfg, dataset, self.run_dir(run_id), callbacks=[_RunCallbacks(self, active, cfg.steps)], evaluate=evaluate
             )
             result = trainer.run(stop_event=active.stop_event)
-            final_step = int(getattr(result, "step", active.last_step) or active.last_step)
+            final_step = int(result.final_step)
             if final_step >= cfg.steps:
                 state = RunState.COMPLETED
             elif active.shutting_down:
@@ -393,9 +393,13 @@ class LearnerHandler:
     def _on_progress(self, active: _ActiveRun, step: int, total: int, metrics: Mapping[str, float]) -> None:
         now = time.monotonic()
         elapsed = now - active.last_time
-        rate = (step - active.last_step) / elapsed if elapsed > 0 and step > active.last_step else 0.0
-        active.last_step, active.last_time = step, now
         clean = {str(k): float(v) for k, v in metrics.items() if isinstance(v, (int, float))}
+        measured = clean.pop("steps_per_second", None)  # the trainer's own figure, when it gives one
+        if measured is not None:
+            rate = measured
+        else:
+            rate = (step - active.last_step) / elapsed if elapsed > 0 and step > active.last_step else 0.0
+        active.last_step, active.last_time = step, now
         progress = TrainingProgress(step=step, total_steps=total, steps_per_second=rate, metrics=clean)
         self.registry.update_progress(active.run_id, step, rate, clean)
         active.events.publish(RunEvent(progress=progress))

@@ -7,6 +7,7 @@ consistency checks are the handler's job.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -29,9 +30,11 @@ from services.records import (
 
 
 def timestamp_to_proto(seconds: float) -> timestamp_pb2.Timestamp:
-    ts = timestamp_pb2.Timestamp()
-    ts.FromNanoseconds(int(round(seconds * 1e9)))
-    return ts
+    whole = math.floor(seconds)
+    nanos = int(round((seconds - whole) * 1e9))
+    if nanos >= 1_000_000_000:
+        whole, nanos = whole + 1, nanos - 1_000_000_000
+    return timestamp_pb2.Timestamp(seconds=int(whole), nanos=nanos)
 
 
 def timestamp_from_proto(ts: timestamp_pb2.Timestamp) -> float:
@@ -46,7 +49,18 @@ def struct_to_proto(values: Mapping[str, Any]) -> struct_pb2.Struct:
 
 
 def struct_from_proto(s: struct_pb2.Struct) -> dict[str, Any]:
-    return json_format.MessageToDict(s)
+    """A Struct as a dict; integral numbers come back as ints (256.0 -> 256)."""
+    return _ints(json_format.MessageToDict(s))
+
+
+def _ints(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _ints(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_ints(v) for v in value]
+    if isinstance(value, float) and value.is_integer() and abs(value) < 2**53:
+        return int(value)
+    return value
 
 
 def _jsonable(value: Any) -> Any:

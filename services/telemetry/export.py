@@ -3,16 +3,22 @@
 from __future__ import annotations
 
 import csv
+import logging
+import struct
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
 from google.protobuf import json_format
-from mcap.reader import make_reader
+from mcap.exceptions import EndOfFile, McapError
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
 from mcap_protobuf.decoder import DecoderFactory
 
 from services.telemetry.mcap_sink import segment_paths
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -26,19 +32,48 @@ class TelemetryMessage:
 
 
 def read_messages(paths: Sequence[Path], topics: Sequence[str] | None = None) -> Iterator[TelemetryMessage]:
-    """Decoded messages of the given MCAP files, file by file, in log-time order within each."""
+    """Decoded messages of the given MCAP files, file by file, in the order they were written.
+
+    Reads the records sequentially, so a file whose writer died (no summary, no footer, maybe
+    a torn last record) yields everything up to its last complete record.
+    """
+    wanted = set(topics) if topics else None
     for path in paths:
+        factory = DecoderFactory()
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
+        decoders: dict[int, Any] = {}
         with open(path, "rb") as fh:
-            reader = make_reader(fh, decoder_factories=[DecoderFactory()])
-            for schema, channel, message, decoded in reader.iter_decoded_messages(
-                topics=list(topics) if topics else None, log_time_order=True
-            ):
-                yield TelemetryMessage(
-                    topic=channel.topic,
-                    schema=schema.name if schema else "",
-                    log_time_ns=message.log_time,
-                    message=decoded,
-                )
+            records = StreamReader(fh, skip_magic=False).records
+            while True:
+                try:
+                    record = next(records)
+                except StopIteration:
+                    break
+                except (EndOfFile, McapError, struct.error, ValueError) as exc:
+                    log.warning("%s: stopped reading at a damaged or unfinished record (%s)", path, exc)
+                    break
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Message):
+                    channel = channels.get(record.channel_id)
+                    if channel is None or (wanted is not None and channel.topic not in wanted):
+                        continue
+                    decoder = decoders.get(channel.id)
+                    if decoder is None:
+                        schema = schemas.get(channel.schema_id)
+                        decoder = factory.decoder_for(channel.message_encoding, schema)
+                        if decoder is None:
+                            continue
+                        decoders[channel.id] = decoder
+                    yield TelemetryMessage(
+                        topic=channel.topic,
+                        schema=schemas[channel.schema_id].name,
+                        log_time_ns=record.log_time,
+                        message=decoder(record.data),
+                    )
 
 
 def read_run(run_dir: Path, topics: Sequence[str] | None = None) -> Iterator[TelemetryMessage]:
