@@ -29,8 +29,10 @@ ENVIRONMENTS: dict[str, EnvironmentSpec] = {
     "halfcheetah": EnvironmentSpec("halfcheetah", "HalfCheetah-v5", -280.178953, 12135.0),
     "walker2d": EnvironmentSpec("walker2d", "Walker2d-v5", 1.629008, 4592.3),
     "ant": EnvironmentSpec("ant", "Ant-v5", -325.6, 3879.7),
-    # The multiple-target maze of the paper's low-quality experiments (a2pr's own env);
-    # its reference scores come with its dataset (random policy and best-goal controller).
+    # The multiple-target maze of the paper's low-quality experiments (a2pr's own env).
+    # Reference scores measured over 100 episodes each (maze_data.maze_reference_scores):
+    # uniform random actions return 0.0 (no goal reached in 200 steps), the noise-free
+    # controller to the reward-4 goal returns 4.0.
     "maze": EnvironmentSpec("maze", "a2pr/MultiTargetMaze-v0", 0.0, 4.0),
 }
 

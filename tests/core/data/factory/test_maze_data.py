@@ -56,3 +56,11 @@ def test_reference_scores() -> None:
     ref = maze_reference_scores(episodes=20)
     assert ref["best_goal"] == 4.0
     assert 0.0 <= ref["random"] < 0.5
+
+
+def test_task_registry_holds_the_measured_reference_scores() -> None:
+    from a2pr_core.envs.tasks import ENVIRONMENTS
+
+    ref = maze_reference_scores(episodes=100)
+    assert ENVIRONMENTS["maze"].ref_min_score == ref["random"]
+    assert ENVIRONMENTS["maze"].ref_max_score == ref["best_goal"]
