@@ -5,4 +5,11 @@ This package never imports grpc, ray, mcap or prometheus_client: the service lay
 ``services/`` adapts it to the outside world.
 """
 
+import os as _os
+
+# Idle OpenMP threads sleep instead of spin-waiting: with spinning, torch on a small shared
+# machine collapses 10x or more as soon as another process competes for the cores (README,
+# "Threads"). It must be set before torch starts its OpenMP runtime, hence here.
+_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 __version__ = "0.1.0"

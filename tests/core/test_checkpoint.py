@@ -1,0 +1,117 @@
+"""Checkpoints: bit-identical round trip, tamper and corruption detection, exact resume."""
+
+from __future__ import annotations
+
+import json
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from a2pr_core.checkpoint import CheckpointError, list_checkpoints, load_checkpoint, read_checkpoint_meta
+from a2pr_core.config import TrainConfig
+from a2pr_core.data import load_dataset
+from a2pr_core.training import Trainer
+
+
+def tiny_config(**kw) -> TrainConfig:
+    base = dict(algo="a2pr", task="hopper-random", steps=40, eval_every=0, eval_episodes=0, mc_states=0,
+                checkpoint_every=20, log_every=10, overrides={"batch_size": 32})
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+@pytest.fixture
+def trained(tmp_path: Path, hopper_hdf5: Path) -> tuple[Trainer, Path]:
+    trainer = Trainer(tiny_config(), load_dataset(str(hopper_hdf5)), tmp_path / "run")
+    result = trainer.run()
+    assert result.checkpoint is not None
+    return trainer, result.checkpoint
+
+
+def test_roundtrip_gives_bit_identical_actions_and_values(trained, hopper_arrays):
+    trainer, path = trained
+    ckpt = load_checkpoint(path)
+    obs = hopper_arrays["observations"][:64]
+    live, loaded = trainer.policy(), ckpt.policy
+    a_live, a_loaded = live.act(obs), loaded.act(obs)
+    assert np.array_equal(a_live, a_loaded)
+    assert np.array_equal(live.q_value(obs, a_live), loaded.q_value(obs, a_loaded))
+    assert ckpt.step == 40 and ckpt.algo == "a2pr" and ckpt.env_id == "Hopper-v5"
+    assert np.array_equal(ckpt.normalizer.mean, trainer.normalizer.mean) and ckpt.normalizer.eps == 1e-3
+    assert ckpt.train_config["task"] == "hopper-random" and ckpt.algo_config["w1"] == 1.5
+    assert set(ckpt.algorithm.networks) == {"actor", "actor_target", "critic", "critic_target", "value", "vae"}
+    assert load_checkpoint(path.read_bytes()).step == 40
+
+
+def test_tampered_byte_is_rejected(trained):
+    _, path = trained
+    data = bytearray(path.read_bytes())
+    data[-100] ^= 0x01
+    with pytest.raises(CheckpointError, match="checksum"):
+        load_checkpoint(bytes(data))
+
+
+def test_tampered_metadata_is_rejected(trained):
+    _, path = trained
+    data = path.read_bytes()
+    meta = read_checkpoint_meta(data)
+    assert meta["step"] == 40
+    forged = data.replace(b'\\"step\\": 40', b'\\"step\\": 41')
+    assert forged != data
+    with pytest.raises(CheckpointError):
+        load_checkpoint(forged)
+
+
+@pytest.mark.parametrize("mangle", ["truncate", "empty", "random", "pickle", "json"])
+def test_corrupt_and_foreign_files_are_clear_errors(trained, tmp_path, mangle):
+    _, path = trained
+    data = path.read_bytes()
+    marker = tmp_path / "pwned"
+    bad = {
+        "truncate": data[: len(data) // 2],
+        "empty": b"",
+        "random": np.random.default_rng(0).bytes(4096),
+        "pickle": pickle.dumps({"x": 1}),
+        "json": json.dumps({"a2pr": 1}).encode(),
+    }[mangle]
+    with pytest.raises(CheckpointError):
+        load_checkpoint(bad)
+    assert not marker.exists()
+
+
+def test_torch_pickle_checkpoint_is_refused_without_unpickling(tmp_path):
+    class Boom:
+        def __reduce__(self):
+            return (Path.touch, (tmp_path / "pwned",))
+
+    evil = tmp_path / "evil.a2pr"
+    torch.save({"payload": Boom()}, evil)
+    with pytest.raises(CheckpointError):
+        load_checkpoint(evil)
+    assert not (tmp_path / "pwned").exists()
+
+
+def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path, hopper_hdf5):
+    ds = load_dataset(str(hopper_hdf5))
+    straight = Trainer(tiny_config(steps=40), ds, tmp_path / "a")
+    straight.run()
+    first = Trainer(tiny_config(steps=20), ds, tmp_path / "b")
+    first.run()
+    resumed = Trainer(tiny_config(steps=40), ds, tmp_path / "b")
+    assert resumed.step == 20
+    resumed.run()
+    lines_a = (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()
+    lines_b = (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
+
+    def losses(lines):
+        return [{k: v for k, v in json.loads(x).items() if k != "steps_per_second"} for x in lines]
+
+    assert losses(lines_a) == losses(lines_b)
+    a, b = load_checkpoint(list_checkpoints(tmp_path / "a" / "checkpoints")[-1][1]), \
+        load_checkpoint(list_checkpoints(tmp_path / "b" / "checkpoints")[-1][1])
+    for name, net in a.algorithm.networks.items():
+        for pa, pb in zip(net.parameters(), b.algorithm.networks[name].parameters()):
+            assert torch.equal(pa, pb), name

@@ -1,0 +1,80 @@
+"""Configs are validated at parse time with errors naming the field, the value and the choices."""
+
+import pytest
+
+from a2pr_core.config import (
+    A2PRConfig,
+    ConfigError,
+    IQLConfig,
+    TD3BCConfig,
+    TrainConfig,
+    config_to_dict,
+    resolve_algo_config,
+)
+from a2pr_core.presets import A2PR_TASK_PRESETS
+
+
+@pytest.mark.parametrize("task", sorted(A2PR_TASK_PRESETS))
+def test_every_table_row_is_a_preset(task):
+    cfg = resolve_algo_config("a2pr", task)
+    row = A2PR_TASK_PRESETS[task]
+    assert (cfg.w1, cfg.w2, cfg.gamma, cfg.alpha) == (row["w1"], row["w2"], row["gamma"], row["alpha"])
+
+
+def test_preset_values_from_the_paper_table():
+    c = resolve_algo_config("a2pr", "halfcheetah-medium-expert-v2")
+    assert (c.w1, c.w2, c.gamma, c.alpha) == (1.0, 15.0, 0.99, 40.0)
+    c = resolve_algo_config("a2pr", "hopper-medium")
+    assert (c.w1, c.w2, c.gamma, c.alpha) == (1.0, 0.4, 0.995, 2.5)
+
+
+def test_unknown_table_task_gets_defaults_and_override_wins():
+    c = resolve_algo_config("a2pr", "hopper-expert")
+    assert (c.w1, c.w2, c.gamma, c.alpha) == (1.0, 1.0, 0.99, 2.5)
+    c = resolve_algo_config("a2pr", "hopper-medium", {"w2": 3, "variant": "paper"})
+    assert c.w2 == 3.0 and isinstance(c.w2, float) and c.variant == "paper" and c.gamma == 0.995
+
+
+def test_defaults_match_the_spec():
+    c = A2PRConfig()
+    assert (c.actor_lr, c.critic_lr, c.value_lr, c.vae_lr) == (3e-4, 3e-4, 3e-4, 1e-3)
+    assert (c.batch_size, c.tau, c.policy_noise, c.noise_clip, c.policy_freq) == (256, 0.005, 0.2, 0.5, 2)
+    assert c.advantage_threshold == 0.0 and c.variant == "official" and c.arch == "official"
+    assert TD3BCConfig().alpha == 2.5
+    i = IQLConfig()
+    assert (i.expectile, i.beta, i.max_exp_adv, i.tau) == (0.7, 3.0, 100.0, 0.005)
+
+
+@pytest.mark.parametrize(
+    "kwargs, field, words",
+    [
+        ({"algo": "sac"}, "algo", ["a2pr", "td3bc", "iql"]),
+        ({"task": "pendulum-medium"}, "task", ["hopper", "medium-replay"]),
+        ({"steps": 0}, "steps", ["> 0"]),
+        ({"steps": "100"}, "steps", ["integer", "'100'"]),
+        ({"seed": -1}, "seed", [">= 0"]),
+        ({"device": "gpu0"}, "device", ["cuda"]),
+        ({"threads": True}, "threads", ["integer"]),
+        ({"noise_sigmas": [float("nan")]}, "noise_sigmas[0]", ["finite"]),
+        ({"overrides": {"actor_lr": -0.1}}, "overrides.actor_lr", ["> 0", "-0.1"]),
+        ({"overrides": {"variant": "fast"}}, "overrides.variant", ["official", "paper"]),
+        ({"overrides": {"lr": 1.0}}, "overrides.lr", ["accepted fields", "actor_lr"]),
+        ({"overrides": {"use_aapc": "no"}}, "overrides.use_aapc", ["true or false"]),
+    ],
+)
+def test_bad_values_name_field_and_choices(kwargs, field, words):
+    with pytest.raises(ConfigError) as info:
+        TrainConfig(**kwargs)
+    assert info.value.field == field
+    for w in words:
+        assert w in str(info.value)
+
+
+def test_config_is_frozen_and_roundtrips():
+    c = resolve_algo_config("a2pr", "walker2d-medium")
+    with pytest.raises(Exception):
+        c.alpha = 1.0  # type: ignore[misc]
+    assert A2PRConfig.from_dict(config_to_dict(c)) == c
+    tc = TrainConfig(noise_sigmas=[0.1, 1])
+    assert tc.noise_sigmas == (0.1, 1.0)
+    assert TrainConfig.from_dict(config_to_dict(tc)) == tc
