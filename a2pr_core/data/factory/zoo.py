@@ -109,10 +109,12 @@ def train(
     eval_episodes: int = 10,
     progress: bool = True,
     command: str | None = None,
+    out_root: Path | None = None,
 ) -> Path:
     """Train SAC on ``env`` for ``steps`` env steps in total, then ``finalize``; returns the zoo dir.
 
     With ``resume`` an interrupted (or shorter) run continues from its last checkpoint.
+    ``out_root`` replaces the package's zoo directory (tests, experiments).
     """
     import torch
     from stable_baselines3 import SAC
@@ -187,7 +189,7 @@ def train(
         finally:
             callback.bar.close()
     gym_env.close()
-    return finalize(env)
+    return finalize(env, out_root=out_root)
 
 
 @dataclass(frozen=True)

@@ -85,3 +85,18 @@ def test_shipped_manifest_is_consistent(env: str) -> None:
     assert m["commands"] and m["commands"][0].startswith("a2pr zoo train")
     chain = zoo.replay_chain(env)
     assert chain[0][0] == "random" and len(chain) == 1 + len(m["medium_replay_chain"]["files"])
+
+
+@pytest.mark.slow
+def test_train_resumes_and_ships_a_manifest(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A tiny real SAC run (about 20 s): interrupted at 1000 steps, resumed to 1500."""
+    monkeypatch.setenv("A2PR_ZOO_WORK_DIR", str(tmp_path / "work"))
+    monkeypatch.setitem(zoo.SAC_HYPERPARAMETERS, "learning_starts", 300)
+    out = tmp_path / "zoo"
+    kwargs = dict(snapshot_every=500, progress=False, eval_episodes=2, out_root=out)
+    zoo.train("hopper", steps=1000, **kwargs)
+    zoo.train("hopper", steps=1500, resume=True, **kwargs)
+    m = zoo.load_manifest("hopper", out)
+    assert [s["step"] for s in m["snapshots"]] == [500, 1000, 1500]
+    assert m["commands"] == ["a2pr zoo train hopper --steps 1000", "a2pr zoo train hopper --steps 1500"]
+    assert zoo.zoo_policy("hopper", "expert", stochastic=False, root=out) is not None
