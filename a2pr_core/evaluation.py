@@ -1,14 +1,24 @@
 """Evaluation (ALGORITHM.md section 5): returns and D4RL-normalized scores, Monte-Carlo true
 values against the critic's estimates, and noisy-state scores.
 
-Several environments run side by side with one batched policy forward per step. Episode ``i``
-of an evaluation always uses env seed ``seed + 100 + i`` (and its own noise stream), whoever
-runs it, so results do not depend on how episodes are split across Ray actors.
+Several environments run side by side with one batched policy forward per step; a slot whose
+episode ends takes the next episode at once, so the batch stays full until the work runs out.
+Episode ``i`` of an evaluation always uses env seed ``seed + 100 + i`` (and its own noise
+stream), whoever runs it, and the policy sees each observation in a fixed-shape block of
+``FORWARD_ROWS`` rows (padded), because a float32 matmul's rounding depends on the batch
+shape: with a fixed shape a row's action does not depend on which other episodes share the
+batch. Together these make results identical however episodes are split across Ray actors,
+and identical between the learner's inline evaluation and the evaluators.
+
+Creating a MuJoCo environment costs milliseconds; callers that evaluate repeatedly pass an
+``EnvPool`` to keep environments alive between calls (``reset(seed=...)`` restores everything
+an episode depends on, so a reused environment gives the same episode as a new one).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections import deque
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -17,7 +27,10 @@ import numpy as np
 from a2pr_core.envs.tasks import make_env, normalized_score
 
 EVAL_SEED_OFFSET = 100
-DEFAULT_BATCH = 32
+# Environments stepped side by side.
+DEFAULT_BATCH = 16
+# Rows of every policy / critic forward during evaluation (the batch-shape invariance above).
+FORWARD_ROWS = 8
 
 
 class Actor(Protocol):
@@ -50,6 +63,126 @@ class EvalReport:
     details: dict[str, list[float]] = field(default_factory=dict)
 
 
+class EnvPool:
+    """Environments kept alive between evaluations, by env id. Not thread-safe: one per
+    evaluating thread (an evaluator actor owns one)."""
+
+    def __init__(self) -> None:
+        self._envs: dict[str, list[Any]] = {}
+
+    def get(self, env_id: str, n: int) -> list[Any]:
+        """``n`` environments of ``env_id`` (created on first use, then reused)."""
+        envs = self._envs.setdefault(env_id, [])
+        while len(envs) < n:
+            envs.append(make_env(env_id))
+        return envs[:n]
+
+    def close(self) -> None:
+        for envs in self._envs.values():
+            for env in envs:
+                env.close()
+        self._envs.clear()
+
+    def __enter__(self) -> EnvPool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _blocked(fn: Callable[..., np.ndarray], *arrays: np.ndarray) -> np.ndarray:
+    """``fn`` applied to the rows of ``arrays`` in zero-padded blocks of ``FORWARD_ROWS``."""
+    n = len(arrays[0])
+    out = []
+    for start in range(0, n, FORWARD_ROWS):
+        parts = [a[start : start + FORWARD_ROWS] for a in arrays]
+        m = len(parts[0])
+        if m < FORWARD_ROWS:
+            parts = [np.concatenate([p, np.zeros((FORWARD_ROWS - m, *p.shape[1:]), p.dtype)]) for p in parts]
+        out.append(np.asarray(fn(*parts))[:m])
+    return np.concatenate(out)
+
+
+class _Rollout:
+    """One running episode in a slot."""
+
+    __slots__ = ("job", "env", "seed", "rng", "total", "discount", "length", "traj", "estimate")
+
+    def __init__(self, job: int, env: Any, seed: int) -> None:
+        self.job = job
+        self.env = env
+        self.seed = seed
+        self.rng: np.random.Generator | None = None
+        self.total = 0.0
+        self.discount = 1.0
+        self.length = 0
+        self.traj: list[tuple[float, float]] = []
+        self.estimate = float("nan")
+
+
+def _roll(
+    policy: Actor,
+    envs: list[Any],
+    jobs: Sequence[int],
+    start: Callable[[_Rollout], np.ndarray],
+    seen: Callable[[_Rollout, np.ndarray], np.ndarray],
+    gamma: float,
+    max_steps: int | None,
+    on_first_action: Callable[[list[_Rollout], np.ndarray, np.ndarray], None] | None = None,
+    record_xy: bool = False,
+) -> list[_Rollout]:
+    """Run ``jobs`` over the slots ``envs``; a freed slot starts the next job at once."""
+    pending = deque(jobs)
+    slots: list[_Rollout | None] = [None] * len(envs)
+    obs = np.zeros((len(envs), 0), np.float32)
+    done: list[_Rollout] = []
+    fresh: list[int] = []
+
+    def fill(k: int) -> None:
+        nonlocal obs
+        if not pending:
+            slots[k] = None
+            return
+        ro = _Rollout(pending.popleft(), envs[k], 0)
+        o = np.asarray(start(ro), dtype=np.float32)
+        if obs.shape[1] != o.shape[0]:
+            obs = np.zeros((len(envs), o.shape[0]), np.float32)
+        obs[k] = o
+        slots[k] = ro
+        fresh.append(k)
+
+    for k in range(len(envs)):
+        fill(k)
+    while True:
+        active = [k for k in range(len(envs)) if slots[k] is not None]
+        if not active:
+            break
+        rows = np.stack([seen(slots[k], obs[k]) for k in active])  # type: ignore[arg-type]
+        actions = _blocked(policy.act, rows)
+        if on_first_action is not None and fresh:
+            pos = {k: j for j, k in enumerate(active)}
+            firsts = [pos[k] for k in fresh]
+            on_first_action([slots[k] for k in fresh], rows[firsts], actions[firsts])  # type: ignore[misc]
+        fresh = []
+        for j, k in enumerate(active):
+            ro = slots[k]
+            assert ro is not None
+            if record_xy:
+                ro.traj.append((float(obs[k][0]), float(obs[k][1])))
+            o, r, terminated, truncated, _ = ro.env.step(actions[j])
+            obs[k] = o
+            ro.total += ro.discount * float(r)
+            ro.discount *= gamma
+            ro.length += 1
+            if terminated or truncated or (max_steps is not None and ro.length >= max_steps):
+                if record_xy:
+                    ro.traj.append((float(o[0]), float(o[1])))
+                done.append(ro)
+                fill(k)
+    order = {job: n for n, job in enumerate(jobs)}
+    return sorted(done, key=lambda ro: order[ro.job])
+
+
 def run_episodes(
     policy: Actor,
     env_id: str,
@@ -59,63 +192,37 @@ def run_episodes(
     batch: int = DEFAULT_BATCH,
     max_steps: int | None = None,
     record_xy: bool = False,
+    envs: EnvPool | None = None,
 ) -> list[EpisodeResult]:
-    """Run the given episodes (env seed ``seed + 100 + index``) with the deterministic policy.
+    """Run the given episodes (env seed ``seed + 100 + index``) with the deterministic policy,
+    ``batch`` environments side by side (``envs``: reuse that pool's environments).
 
     ``noise_sigma > 0`` adds ``N(0, sigma^2)`` to every observation the policy sees (the env
     itself is unchanged), drawn from a stream seeded by the episode's seed.
     """
-    results: list[EpisodeResult] = []
     indices = list(episode_indices)
-    for start in range(0, len(indices), batch):
-        chunk = indices[start : start + batch]
-        envs = [make_env(env_id) for _ in chunk]
-        try:
-            results.extend(_run_chunk(policy, envs, chunk, seed, noise_sigma, max_steps, record_xy))
-        finally:
-            for env in envs:
-                env.close()
-    return results
+    if not indices:
+        return []
 
+    def start(ro: _Rollout) -> np.ndarray:
+        ro.seed = seed + EVAL_SEED_OFFSET + ro.job
+        ro.rng = np.random.default_rng([ro.seed, 1])
+        return ro.env.reset(seed=ro.seed)[0]
 
-def _run_chunk(
-    policy: Actor,
-    envs: list[Any],
-    chunk: list[int],
-    seed: int,
-    noise_sigma: float,
-    max_steps: int | None,
-    record_xy: bool,
-) -> list[EpisodeResult]:
-    seeds = [seed + EVAL_SEED_OFFSET + i for i in chunk]
-    obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, seeds)]).astype(np.float32)
-    noise_rngs = [np.random.default_rng([s, 1]) for s in seeds]
-    n = len(envs)
-    returns = np.zeros(n)
-    lengths = np.zeros(n, dtype=int)
-    active = np.ones(n, dtype=bool)
-    trajs: list[list[tuple[float, float]]] = [[] for _ in range(n)]
-    while active.any():
-        idx = np.flatnonzero(active)
-        seen = obs[idx]
+    def seen(ro: _Rollout, o: np.ndarray) -> np.ndarray:
         if noise_sigma > 0:
-            seen = seen + np.stack([noise_rngs[i].normal(0.0, noise_sigma, size=seen.shape[1]) for i in idx]).astype(np.float32)
-        actions = policy.act(seen)
-        for j, i in enumerate(idx):
-            if record_xy:
-                trajs[i].append((float(obs[i][0]), float(obs[i][1])))
-            o, r, terminated, truncated, _ = envs[i].step(actions[j])
-            obs[i] = o
-            returns[i] += float(r)
-            lengths[i] += 1
-            if terminated or truncated or (max_steps is not None and lengths[i] >= max_steps):
-                active[i] = False
-                if record_xy:
-                    trajs[i].append((float(o[0]), float(o[1])))
-    return [
-        EpisodeResult(chunk[k], seeds[k], float(returns[k]), int(lengths[k]), tuple(trajs[k]))
-        for k in range(n)
-    ]
+            assert ro.rng is not None
+            return o + ro.rng.normal(0.0, noise_sigma, size=o.shape[0]).astype(np.float32)
+        return o
+
+    pool = envs or EnvPool()
+    try:
+        done = _roll(policy, pool.get(env_id, min(batch, len(indices))), indices, start, seen, 1.0,
+                     max_steps, record_xy=record_xy)
+    finally:
+        if envs is None:
+            pool.close()
+    return [EpisodeResult(ro.job, ro.seed, float(ro.total), ro.length, tuple(ro.traj)) for ro in done]
 
 
 def returns_report(
@@ -153,9 +260,10 @@ def evaluate_returns(
     ref_max_score: float,
     step: int = 0,
     noise_sigma: float = 0.0,
+    envs: EnvPool | None = None,
 ) -> EvalReport:
     """``episodes`` deterministic episodes -> returns (or noisy, if sigma > 0) report."""
-    results = run_episodes(policy, env_id, range(episodes), seed, noise_sigma)
+    results = run_episodes(policy, env_id, range(episodes), seed, noise_sigma, envs=envs)
     return returns_report(step, results, ref_min_score, ref_max_score, noise_sigma)
 
 
@@ -179,56 +287,39 @@ def monte_carlo_values(
     dataset_states: tuple[np.ndarray, np.ndarray] | None = None,
     batch: int = DEFAULT_BATCH,
     max_steps: int | None = None,
+    envs: EnvPool | None = None,
 ) -> list[ValueSample]:
     """For each start state: the critic's ``Q1(s, pi(s))`` and the discounted return of the
     rollout that follows pi from s (same gamma). Start states are drawn from the env's
     initial-state distribution (seed ``seed + 100 + index``) or, with ``dataset_states =
     (qpos, qvel)``, restored from dataset row ``index`` through MuJoCo's ``set_state``."""
-    out: list[ValueSample] = []
     indices = list(state_indices)
-    for start in range(0, len(indices), batch):
-        chunk = indices[start : start + batch]
-        envs = [make_env(env_id) for _ in chunk]
-        try:
-            obs_list = []
-            for env, i in zip(envs, chunk):
-                o, _ = env.reset(seed=seed + EVAL_SEED_OFFSET + i)
-                if dataset_states is not None:
-                    qpos, qvel = dataset_states
-                    env.unwrapped.set_state(qpos[i], qvel[i])
-                    o = env.unwrapped._get_obs()
-                obs_list.append(o)
-            obs = np.stack(obs_list).astype(np.float32)
-            first_actions = policy.act(obs)
-            estimates = policy.q_value(obs, first_actions)
-            n = len(envs)
-            disc_return = np.zeros(n)
-            discount = np.ones(n)
-            steps = np.zeros(n, dtype=int)
-            active = np.ones(n, dtype=bool)
-            actions = first_actions
-            while active.any():
-                idx = np.flatnonzero(active)
-                for j, i in enumerate(idx):
-                    o, r, terminated, truncated, _ = envs[i].step(actions[j])
-                    obs[i] = o
-                    disc_return[i] += discount[i] * float(r)
-                    discount[i] *= gamma
-                    steps[i] += 1
-                    if terminated or truncated or (max_steps is not None and steps[i] >= max_steps):
-                        active[i] = False
-                idx = np.flatnonzero(active)
-                if len(idx):
-                    actions = policy.act(obs[idx])
-            source = "dataset" if dataset_states is not None else "initial"
-            out.extend(
-                ValueSample(chunk[k], source, float(estimates[k]), float(disc_return[k]), int(steps[k]))
-                for k in range(n)
-            )
-        finally:
-            for env in envs:
-                env.close()
-    return out
+    if not indices:
+        return []
+
+    def start(ro: _Rollout) -> np.ndarray:
+        ro.seed = seed + EVAL_SEED_OFFSET + ro.job
+        o, _ = ro.env.reset(seed=ro.seed)
+        if dataset_states is not None:
+            qpos, qvel = dataset_states
+            ro.env.unwrapped.set_state(qpos[ro.job], qvel[ro.job])
+            o = ro.env.unwrapped._get_obs()
+        return o
+
+    def first(started: list[_Rollout], rows: np.ndarray, actions: np.ndarray) -> None:
+        estimates = _blocked(policy.q_value, rows, actions)
+        for ro, q in zip(started, estimates):
+            ro.estimate = float(q)
+
+    pool = envs or EnvPool()
+    try:
+        done = _roll(policy, pool.get(env_id, min(batch, len(indices))), indices, start,
+                     lambda ro, o: o, gamma, max_steps, on_first_action=first)
+    finally:
+        if envs is None:
+            pool.close()
+    source = "dataset" if dataset_states is not None else "initial"
+    return [ValueSample(ro.job, source, ro.estimate, float(ro.total), ro.length) for ro in done]
 
 
 def value_report(step: int, samples: Sequence[ValueSample]) -> EvalReport:

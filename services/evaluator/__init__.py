@@ -1,0 +1,3 @@
+"""The evaluator: Ray actors that roll out checkpoints (returns, Monte-Carlo true Q, noisy
+states), the pool that spreads a checkpoint's work over them, and the driver that follows the
+learner's checkpoint streams and reports results back."""
