@@ -18,6 +18,9 @@ COMMAND_MODULES: tuple[str, ...] = (
     "services.cli.train",
     "services.cli.data",
     "services.cli.zoo",
+    "services.cli.learner",
+    "services.cli.runs",
+    "services.cli.up",
 )
 
 

@@ -320,8 +320,8 @@ class LearnerHandler:
         if resume_step is not None:
             self.registry.set_state(run.run_id, RunState.PENDING)
         telemetry = self._open_telemetry(run)
-        if resume_step is not None and telemetry.prometheus is not None:
-            telemetry.prometheus.start_counting_at(resume_step)
+        if telemetry.prometheus is not None:
+            telemetry.prometheus.start_counting_at(resume_step or 0)
         active.last_step = resume_step or 0
         active.thread = threading.Thread(
             target=self._train, args=(active, cfg, dataset_source, evaluate), name=f"a2pr-train-{run.run_id}",

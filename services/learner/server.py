@@ -62,7 +62,7 @@ class LearnerServer:
             self.grpc_server.wait_for_termination()
             return
         while not stop_event.wait(0.5):
-            if self.grpc_server.wait_for_termination(timeout=0):
+            if not self.grpc_server.wait_for_termination(timeout=0):  # True means "timed out"
                 return
 
 

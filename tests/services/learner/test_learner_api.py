@@ -128,7 +128,7 @@ def test_train_watch_stream_report_and_metrics(learner) -> None:
     }
     labels = (("algorithm", "a2pr"), ("run", run.run_id), ("task", "hopper-random"))
     noisy = tuple(sorted((*labels, ("sigma", "0.5"))))
-    assert scraped[("a2pr_train_steps_total", labels)] == 75  # counted from the first report (step 25) on
+    assert scraped[("a2pr_train_steps_total", labels)] == 100
     assert scraped[("a2pr_eval_normalized_score", labels)] == 1.5
     assert scraped[("a2pr_eval_value_error", labels)] == 1.0
     assert scraped[("a2pr_eval_noisy_normalized_score", noisy)] == 0.5

@@ -1,0 +1,95 @@
+"""``a2pr learner serve``: run the gRPC learner service (and its /metrics endpoint)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import threading
+from pathlib import Path
+
+DEFAULT_PORT = 50051
+DEFAULT_METRICS_PORT = 9101
+
+
+def default_root() -> Path:
+    """``$A2PR_LEARNER_ROOT`` if set, else ``./runs/learner``."""
+    return Path(os.environ.get("A2PR_LEARNER_ROOT", "runs/learner"))
+
+
+def default_address() -> str:
+    """``$A2PR_LEARNER`` if set, else ``127.0.0.1:50051``."""
+    return os.environ.get("A2PR_LEARNER", f"127.0.0.1:{DEFAULT_PORT}")
+
+
+def add_server_arguments(p: argparse.ArgumentParser) -> None:
+    """The learner's options (shared with ``a2pr up``)."""
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default: 127.0.0.1)")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"gRPC port (default: {DEFAULT_PORT}; 0 picks one)")
+    p.add_argument("--root", type=Path, default=None,
+                   help="runs, registry and telemetry (default: $A2PR_LEARNER_ROOT or ./runs/learner)")
+    p.add_argument("--data-dir", type=Path, default=None,
+                   help="datasets the learner may train on (default: $A2PR_DATA_DIR or ~/.cache/a2pr/datasets)")
+    p.add_argument("--metrics-port", type=int, default=DEFAULT_METRICS_PORT,
+                   help=f"Prometheus /metrics port (default: {DEFAULT_METRICS_PORT}; -1 disables)")
+    p.add_argument("--max-runs", type=int, default=4, help="most runs training at once (default: 4)")
+    p.add_argument("--no-resume", action="store_true", help="do not resume runs interrupted by a previous shutdown")
+    p.add_argument("--no-mcap", action="store_true", help="do not write MCAP telemetry files")
+
+
+def start_server(args: argparse.Namespace):  # -> services.learner.server.LearnerServer
+    from services.learner.server import serve
+
+    return serve(
+        port=args.port,
+        root_dir=args.root or default_root(),
+        host=args.host,
+        metrics_port=None if args.metrics_port < 0 else args.metrics_port,
+        data_dir=args.data_dir,
+        max_active_runs=args.max_runs,
+        resume=not args.no_resume,
+        mcap=not args.no_mcap,
+    )
+
+
+def install_stop_signals(stop: threading.Event) -> None:
+    """SIGINT and SIGTERM set ``stop`` (graceful shutdown: runs checkpoint and become INTERRUPTED)."""
+
+    def handler(signum: int, frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    try:
+        server = start_server(args)
+    except OSError as exc:
+        print(f"a2pr learner: {exc}", file=sys.stderr)
+        return 1
+    print(f"learner listening on {server.address}  (root {server.handler.root_dir})", flush=True)
+    if server.metrics_url:
+        print(f"metrics at {server.metrics_url}", flush=True)
+    stop = threading.Event()
+    install_stop_signals(stop)
+    server.wait(stop)
+    print("shutting down: stopping runs (they resume on the next start)...", flush=True)
+    server.stop()
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("learner", help="the gRPC learner service")
+    learner_sub = p.add_subparsers(dest="learner_command", metavar="COMMAND")
+    serve = learner_sub.add_parser(
+        "serve",
+        help="serve the a2pr.v1.Learner API (health, reflection, /metrics)",
+        description="Serve the learner: StartTraining runs each train in their own thread under --root; "
+        "checkpoints stream to evaluators; MCAP per run; Prometheus on --metrics-port. "
+        "SIGINT/SIGTERM stop it gracefully.",
+    )
+    add_server_arguments(serve)
+    serve.set_defaults(func=cmd_serve)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])

@@ -1,0 +1,289 @@
+"""``a2pr submit``, ``a2pr watch RUN`` and ``a2pr runs list|show|stop|export``: the learner's
+client side (export reads the run's MCAP files from the learner's root directly)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from services.cli.learner import default_address, default_root
+
+
+def _parse_override(text: str) -> tuple[str, Any]:
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"--set expects KEY=VALUE, got {text!r}")
+    try:
+        value: Any = json.loads(raw)
+    except ValueError:
+        value = raw
+    return key.strip(), value
+
+
+def _sigmas(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--noise-sigmas expects numbers separated by commas, got {text!r}") from None
+
+
+def add_spec_arguments(p: argparse.ArgumentParser, defaults: dict[str, Any] | None = None) -> None:
+    """StartTraining's fields as options (shared with ``a2pr up``)."""
+    d = {"algo": "a2pr", "task": "hopper-medium-replay", "steps": 1_000_000, **(defaults or {})}
+    p.add_argument("--algo", default=d["algo"], help=f"a2pr, td3bc or iql (default: {d['algo']})")
+    p.add_argument("--task", default=d["task"], help=f"task preset and evaluation env (default: {d['task']})")
+    p.add_argument("--dataset", default=d.get("dataset", ""),
+                   help="file name in the learner's data dir, or a factory name (default: the task's name)")
+    p.add_argument("--steps", type=int, default=d["steps"], help=f"gradient steps (default: {d['steps']})")
+    p.add_argument("--seed", type=int, default=None, help="seed (default: 0)")
+    p.add_argument("--checkpoint-every", type=int, default=d.get("checkpoint_every"), help="default: 5000")
+    p.add_argument("--eval-every", type=int, default=d.get("eval_every"), help="default: 5000")
+    p.add_argument("--log-every", type=int, default=d.get("log_every"), help="default: 1000")
+    p.add_argument("--eval-episodes", type=int, default=d.get("eval_episodes"), help="default: 10")
+    p.add_argument("--mc-states", type=int, default=d.get("mc_states"),
+                   help="initial states for Monte-Carlo true Q (default: 10)")
+    p.add_argument("--mc-dataset-states", type=int, default=None, help="dataset states for Monte-Carlo true Q")
+    p.add_argument("--noise-sigmas", type=_sigmas, default=d.get("noise_sigmas", []),
+                   help="observation-noise sigmas, e.g. 0.1,1.0")
+    p.add_argument("--set", dest="overrides", action="append", type=_parse_override, default=[],
+                   metavar="KEY=VALUE", help="override a hyperparameter, e.g. --set w2=0.4 --set variant=paper")
+    p.add_argument("--evaluate-in-learner", action="store_true",
+                   help="also evaluate inside the learner's training thread (without evaluators)")
+
+
+def spec_from_args(args: argparse.Namespace):  # -> services.records.TrainingSpec
+    from services.records import TrainingSpec
+
+    return TrainingSpec(
+        algorithm=args.algo,
+        task=args.task,
+        dataset=args.dataset,
+        steps=args.steps,
+        seed=args.seed,
+        overrides=dict(args.overrides),
+        checkpoint_every=args.checkpoint_every,
+        eval_every=args.eval_every,
+        log_every=args.log_every,
+        eval_episodes=args.eval_episodes,
+        mc_states=args.mc_states,
+        mc_dataset_states=args.mc_dataset_states,
+        noise_sigmas=tuple(args.noise_sigmas),
+        evaluate_in_learner=args.evaluate_in_learner,
+    )
+
+
+def _client(args: argparse.Namespace):
+    from services.learner.client import LearnerClient
+
+    return LearnerClient(args.learner)
+
+
+def _rpc_error(exc: Exception) -> int:
+    import grpc
+
+    if isinstance(exc, grpc.RpcError):
+        print(f"a2pr: {exc.code().name}: {exc.details()}", file=sys.stderr)  # type: ignore[attr-defined]
+        return 1
+    raise exc
+
+
+def _fmt(value: float | None, spec: str = ".1f") -> str:
+    return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else format(value, spec)
+
+
+class ProgressPrinter:
+    """One line per progress report or evaluation: steps/s, latest score and value error."""
+
+    def __init__(self, out=sys.stdout) -> None:
+        self.out = out
+        self.score: tuple[int, float | None] | None = None
+        self.value_error: tuple[int, float | None] | None = None
+        self.noisy: dict[float, float | None] = {}
+
+    def show(self, event: Any) -> None:
+        from services.records import EvalKind
+
+        if event.run is not None:
+            r = event.run
+            line = f"run {r.run_id}: {r.state.value}  step {r.step}/{r.total_steps}"
+            if r.error:
+                line += f"  error: {r.error}"
+            print(line, file=self.out, flush=True)
+        elif event.progress is not None:
+            p = event.progress
+            pct = 100.0 * p.step / p.total_steps if p.total_steps else 0.0
+            parts = [f"step {p.step:>8}/{p.total_steps} ({pct:5.1f}%)", f"{p.steps_per_second:7.1f} steps/s"]
+            if self.score is not None:
+                parts.append(f"score {_fmt(self.score[1])} @{self.score[0]}")
+            if self.value_error is not None:
+                parts.append(f"Q err {_fmt(self.value_error[1], '+.2f')} @{self.value_error[0]}")
+            losses = {k: v for k, v in p.metrics.items() if k.endswith("_loss")}
+            if losses:
+                parts.append(" ".join(f"{k} {v:.3g}" for k, v in sorted(losses.items())))
+            print("  ".join(parts), file=self.out, flush=True)
+        elif event.checkpoint is not None:
+            c = event.checkpoint
+            print(f"checkpoint {c.step} ({c.size_bytes / 1e6:.1f} MB)", file=self.out, flush=True)
+        elif event.evaluation is not None:
+            e = event.evaluation
+            if e.kind is EvalKind.RETURNS:
+                self.score = (e.step, e.normalized_score)
+                print(f"eval @{e.step}: normalized score {_fmt(e.normalized_score)} "
+                      f"(return {_fmt(e.mean_return)}, {e.episodes} episodes)", file=self.out, flush=True)
+            elif e.kind is EvalKind.VALUE:
+                self.value_error = (e.step, e.value_error_mean)
+                print(f"eval @{e.step}: Q estimate {_fmt(e.q_estimate_mean, '.2f')} vs Monte-Carlo "
+                      f"{_fmt(e.mc_true_mean, '.2f')} (error {_fmt(e.value_error_mean, '+.2f')})",
+                      file=self.out, flush=True)
+            else:
+                print(f"eval @{e.step}: noisy sigma={e.noise_sigma:g} score {_fmt(e.normalized_score)}",
+                      file=self.out, flush=True)
+        if event.dropped_events:
+            print(f"({event.dropped_events} events dropped: this terminal reads too slowly)", file=self.out)
+
+
+def watch_run(client: Any, run_id: str, include_history: bool = True) -> Any:
+    """Print the run's events until it ends; returns the final RunInfo."""
+    printer = ProgressPrinter()
+    last = None
+    for event in client.watch(run_id, include_history=include_history):
+        printer.show(event)
+        if event.run is not None:
+            last = event.run
+    return client.get(run_id) if last is None or not last.state.ended else last
+
+
+def cmd_submit(args: argparse.Namespace) -> int:
+    with _client(args) as client:
+        try:
+            run = client.start_training(spec_from_args(args))
+        except Exception as exc:  # noqa: BLE001
+            return _rpc_error(exc)
+        print(run.run_id, flush=True)
+        if args.watch:
+            try:
+                final = watch_run(client, run.run_id)
+            except Exception as exc:  # noqa: BLE001
+                return _rpc_error(exc)
+            return 0 if final.state.value == "completed" else 1
+    return 0
+
+
+def cmd_watch(args: argparse.Namespace) -> int:
+    with _client(args) as client:
+        try:
+            final = watch_run(client, args.run)
+        except Exception as exc:  # noqa: BLE001
+            return _rpc_error(exc)
+    return 0 if final.state.value in ("completed", "running") else 1
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    with _client(args) as client:
+        try:
+            runs = client.list()
+        except Exception as exc:  # noqa: BLE001
+            return _rpc_error(exc)
+    if args.json:
+        from services.learner import serde
+        from google.protobuf import json_format
+
+        print(json.dumps([json_format.MessageToDict(serde.run_to_proto(r)) for r in runs], indent=2))
+        return 0
+    print(f"{'RUN':<48} {'STATE':<11} {'STEP':>17} {'SCORE':>7} {'Q ERR':>8}  CREATED")
+    for r in runs:
+        score = next((e.normalized_score for e in r.latest_evaluations if e.kind.value == "returns"), None)
+        err = next((e.value_error_mean for e in r.latest_evaluations if e.kind.value == "value"), None)
+        created = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(r.created_at))
+        print(f"{r.run_id:<48} {r.state.value:<11} {f'{r.step}/{r.total_steps}':>17} {_fmt(score):>7} "
+              f"{_fmt(err, '+.2f'):>8}  {created}")
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from google.protobuf import json_format
+
+    from services.learner import serde
+
+    with _client(args) as client:
+        try:
+            run = client.get(args.run)
+        except Exception as exc:  # noqa: BLE001
+            return _rpc_error(exc)
+    print(json.dumps(json_format.MessageToDict(serde.run_to_proto(run)), indent=2))
+    return 0
+
+
+def cmd_stop(args: argparse.Namespace) -> int:
+    with _client(args) as client:
+        try:
+            run = client.stop(args.run)
+        except Exception as exc:  # noqa: BLE001
+            return _rpc_error(exc)
+    print(f"stopping {run.run_id} (state {run.state.value}, step {run.step})")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from services.telemetry.export import export_csv
+    from services.telemetry.mcap_sink import segment_paths
+
+    root = args.root or default_root()
+    run_dir = Path(root) / "runs" / args.run
+    if "/" in args.run or ".." in args.run or not segment_paths(run_dir):
+        print(f"a2pr runs export: no MCAP files for run {args.run!r} under {root}/runs", file=sys.stderr)
+        return 1
+    topics = args.topic or None
+    if args.out is None or str(args.out) == "-":
+        rows = export_csv(run_dir, sys.stdout, topics)
+    else:
+        with open(args.out, "w", newline="") as fh:
+            rows = export_csv(run_dir, fh, topics)
+        print(f"wrote {rows} rows to {args.out}", file=sys.stderr)
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    def learner_option(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--learner", default=default_address(),
+                       help="learner address HOST:PORT (default: $A2PR_LEARNER or 127.0.0.1:50051)")
+
+    submit = sub.add_parser("submit", help="start a training run on the learner (StartTraining)",
+                            description="Start a run on a learner; prints its id (and its progress with --watch).")
+    learner_option(submit)
+    add_spec_arguments(submit)
+    submit.add_argument("--watch", action="store_true", help="then watch it until it ends")
+    submit.set_defaults(func=cmd_submit)
+
+    watch = sub.add_parser("watch", help="live progress of a run: steps/s, latest score, value error")
+    learner_option(watch)
+    watch.add_argument("run", help="run id")
+    watch.set_defaults(func=cmd_watch)
+
+    runs = sub.add_parser("runs", help="list, show, stop and export the learner's runs")
+    runs_sub = runs.add_subparsers(dest="runs_command", metavar="COMMAND")
+    ls = runs_sub.add_parser("list", help="every run, newest first")
+    learner_option(ls)
+    ls.add_argument("--json", action="store_true", help="print the runs as JSON")
+    ls.set_defaults(func=cmd_list)
+    show = runs_sub.add_parser("show", help="one run as JSON")
+    learner_option(show)
+    show.add_argument("run")
+    show.set_defaults(func=cmd_show)
+    stop = runs_sub.add_parser("stop", help="stop a run after its current step (it checkpoints)")
+    learner_option(stop)
+    stop.add_argument("run")
+    stop.set_defaults(func=cmd_stop)
+    export = runs_sub.add_parser("export", help="a run's MCAP telemetry as CSV (read from the learner's root)")
+    export.add_argument("run")
+    export.add_argument("--csv", action="store_true", required=True, help="CSV output (the only format)")
+    export.add_argument("--root", type=Path, default=None, help="learner root (default: $A2PR_LEARNER_ROOT or ./runs/learner)")
+    export.add_argument("--out", type=Path, default=None, help="output file (default: stdout)")
+    export.add_argument("--topic", action="append", default=[], help="only this topic (repeatable), e.g. /eval/returns")
+    export.set_defaults(func=cmd_export)
+    runs.set_defaults(func=lambda args: (runs.print_help(), 2)[1])

@@ -1,0 +1,152 @@
+"""``a2pr up``: the whole system on one machine, in one command.
+
+Starts the learner (gRPC on 127.0.0.1, /metrics, MCAP per run), a local Ray with the
+evaluator's actor pool (``services.evaluator.driver.run_evaluator``, its own /metrics), submits
+an A2PR run on a small dataset the factory makes if missing (the multiple-target maze by
+default), shows its live progress until it ends, prints where the MCAP file and the metrics
+are, and stays up until Ctrl-C (``--exit-when-done`` to stop instead).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+import time
+from typing import Any
+
+from services.cli.learner import add_server_arguments, install_stop_signals, start_server
+from services.cli.runs import add_spec_arguments, spec_from_args, watch_run
+
+log = logging.getLogger(__name__)
+
+UP_DEFAULTS: dict[str, Any] = {
+    "algo": "a2pr",
+    "task": "maze",
+    "dataset": "maze",
+    "steps": 20_000,
+    "checkpoint_every": 2_000,
+    "eval_every": 2_000,
+    "log_every": 200,
+    "eval_episodes": 5,
+    "mc_states": 5,
+    "noise_sigmas": [0.1],
+}
+
+
+def _start_evaluator(args: argparse.Namespace, address: str, stop: threading.Event) -> threading.Thread | None:
+    try:
+        from services.evaluator.driver import run_evaluator
+    except ImportError as exc:
+        print(f"evaluator not available ({exc}); the run evaluates inside the learner", flush=True)
+        return None
+
+    def target() -> None:
+        try:
+            run_evaluator(
+                address,
+                ray_address=args.ray_address,
+                num_actors=args.evaluators,
+                metrics_port=None if args.evaluator_metrics_port < 0 else args.evaluator_metrics_port,
+                stop_event=stop,
+            )
+        except Exception:
+            log.exception("the evaluator stopped with an error")
+
+    thread = threading.Thread(target=target, name="a2pr-evaluator", daemon=True)
+    thread.start()
+    return thread
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from services.learner.client import LearnerClient
+
+    try:
+        server = start_server(args)
+    except OSError as exc:
+        print(f"a2pr up: {exc}", file=sys.stderr)
+        return 1
+    stop = threading.Event()
+    install_stop_signals(stop)
+    print(f"learner   {server.address}  (root {server.handler.root_dir})", flush=True)
+    if server.metrics_url:
+        print(f"metrics   {server.metrics_url}", flush=True)
+    evaluator = None
+    if not args.no_evaluator:
+        evaluator = _start_evaluator(args, server.address, stop)
+        if evaluator is not None and args.evaluator_metrics_port >= 0:
+            print(f"evaluator {args.evaluators} Ray actor(s); metrics http://127.0.0.1:{args.evaluator_metrics_port}/metrics",
+                  flush=True)
+    code = 0
+    try:
+        if not args.no_submit:
+            spec = spec_from_args(args)
+            if evaluator is None and not spec.evaluate_in_learner:
+                from dataclasses import replace
+
+                spec = replace(spec, evaluate_in_learner=True)
+            with LearnerClient(server.address) as client:
+                run = client.start_training(spec)
+                print(f"submitted {run.run_id} ({spec.algorithm} on {spec.dataset or spec.task}, "
+                      f"{spec.steps} steps; the dataset is made first if missing)", flush=True)
+                watcher = threading.Thread(target=lambda: watch_run(client, run.run_id, include_history=False),
+                                           daemon=True)
+                watcher.start()
+                while watcher.is_alive() and not stop.is_set():
+                    watcher.join(0.5)
+                if stop.is_set():
+                    client.stop(run.run_id)
+                if evaluator is not None and not stop.is_set():
+                    _wait_for_final_evaluations(client, run.run_id, stop, timeout=args.final_eval_timeout)
+                final = client.get(run.run_id)
+            print(f"\nrun {final.run_id}: {final.state.value} at step {final.step}", flush=True)
+            for e in final.latest_evaluations:
+                what = {"returns": f"score {e.normalized_score}", "value": f"Q err {e.value_error_mean}",
+                        "noisy": f"noisy sigma={e.noise_sigma:g} score {e.normalized_score}"}[e.kind.value]
+                print(f"  latest @{e.step}: {what}")
+            for f in final.mcap_files:
+                print(f"MCAP      {server.handler.root_dir / f}   (Foxglove, or: a2pr runs export {final.run_id} "
+                      f"--csv --root {server.handler.root_dir})")
+            if server.metrics_url:
+                print(f"metrics   {server.metrics_url}")
+            code = 0 if final.state.value == "completed" else 1
+        if not args.exit_when_done and not stop.is_set():
+            print("up; Ctrl-C to stop", flush=True)
+            server.wait(stop)
+    finally:
+        stop.set()
+        if evaluator is not None:
+            evaluator.join(timeout=30)
+        server.stop()
+    return code
+
+
+def _wait_for_final_evaluations(client: Any, run_id: str, stop: threading.Event, timeout: float) -> None:
+    """Give the evaluator time to report the final checkpoint's results."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not stop.is_set():
+        run = client.get(run_id)
+        if any(e.step == run.last_checkpoint_step for e in run.latest_evaluations if e.kind.value == "returns"):
+            return
+        time.sleep(1.0)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "up",
+        help="learner + local Ray evaluators + metrics + MCAP, and a default A2PR run, in one command",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_server_arguments(p)
+    add_spec_arguments(p, UP_DEFAULTS)
+    p.add_argument("--evaluators", type=int, default=2, help="Ray evaluator actors (default: 2)")
+    p.add_argument("--ray-address", default=None, help="an existing Ray cluster (default: start a local one)")
+    p.add_argument("--evaluator-metrics-port", type=int, default=9102, help="evaluator /metrics port (default: 9102; -1 off)")
+    p.add_argument("--no-evaluator", action="store_true", help="no Ray evaluators (the run evaluates in the learner)")
+    p.add_argument("--no-submit", action="store_true", help="only start the services")
+    p.add_argument("--exit-when-done", action="store_true", help="stop everything when the run ends")
+    p.add_argument("--final-eval-timeout", type=float, default=300.0,
+                   help="seconds to wait for the final checkpoint's evaluation (default: 300)")
+    p.set_defaults(func=cmd_up)
