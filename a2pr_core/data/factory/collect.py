@@ -155,7 +155,9 @@ def collect(
     data = {k: np.concatenate([ep[k] for ep in finished])[:n_transitions] for k in FIELDS}
     if not data["terminals"][-1]:
         data["timeouts"][-1] = True
-    return Transitions(data=data, episode_returns=returns, episode_lengths=lengths)
+    # Finished episodes come first; one that the cut at n_transitions shortens is not finished.
+    whole = int(np.searchsorted(np.cumsum(lengths), n_transitions, side="right"))
+    return Transitions(data=data, episode_returns=returns[:whole], episode_lengths=lengths[:whole])
 
 
 def evaluate(

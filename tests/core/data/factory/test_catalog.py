@@ -217,3 +217,18 @@ def test_minari_format_is_readable_through_minari(tmp_path: Path, monkeypatch: p
     assert json.loads((path / "a2pr_metadata.json").read_text())["task"] == "maze"
     # Reused unless forced, like the HDF5 cache.
     assert catalog.make_dataset("maze", size=500, data_dir=tmp_path, fmt="minari", progress=False) == path
+
+
+def test_collect_counts_only_whole_episodes_and_cuts_at_n() -> None:
+    from a2pr_core.data.factory.policies import UniformPolicy
+
+    policy = UniformPolicy(-np.ones(3), np.ones(3))
+    t = collect(lambda: make_env("Hopper-v5"), policy, 2345, seed=0, num_envs=4, progress=False)
+    d = t.data
+    assert len(t) == 2345 and d["timeouts"][-1]
+    ends = np.flatnonzero(d["terminals"] | d["timeouts"])
+    lengths = np.diff(np.r_[-1, ends])
+    # The recorded episodes are the leading whole ones, and their returns add up from the rows.
+    assert t.episode_lengths == lengths[: len(t.episode_lengths)].tolist()
+    sums = np.add.reduceat(d["rewards"].astype(np.float64), np.r_[0, ends[:-1] + 1])
+    np.testing.assert_allclose(t.episode_returns, sums[: len(t.episode_returns)], rtol=1e-5)
