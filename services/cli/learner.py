@@ -7,6 +7,7 @@ import os
 import signal
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 DEFAULT_PORT = 50051
@@ -53,14 +54,25 @@ def start_server(args: argparse.Namespace):  # -> services.learner.server.Learne
     )
 
 
-def install_stop_signals(stop: threading.Event) -> None:
-    """SIGINT and SIGTERM set ``stop`` (graceful shutdown: runs checkpoint and become INTERRUPTED)."""
+def install_stop_signals(stop: threading.Event) -> Callable[[], None]:
+    """SIGINT and SIGTERM set ``stop`` (graceful shutdown: runs checkpoint and become INTERRUPTED).
+
+    Returns a function that restores the previous handlers. Outside the main thread (signals
+    cannot be installed there) it does nothing.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
 
     def handler(signum: int, frame: object) -> None:
         stop.set()
 
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def restore() -> None:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+    return restore
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
@@ -73,10 +85,13 @@ def cmd_serve(args: argparse.Namespace) -> int:
     if server.metrics_url:
         print(f"metrics at {server.metrics_url}", flush=True)
     stop = threading.Event()
-    install_stop_signals(stop)
-    server.wait(stop)
-    print("shutting down: stopping runs (they resume on the next start)...", flush=True)
-    server.stop()
+    restore = install_stop_signals(stop)
+    try:
+        server.wait(stop)
+    finally:
+        print("shutting down: stopping runs (they resume on the next start)...", flush=True)
+        server.stop()
+        restore()
     return 0
 
 

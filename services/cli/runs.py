@@ -99,8 +99,8 @@ def _fmt(value: float | None, spec: str = ".1f") -> str:
 class ProgressPrinter:
     """One line per progress report or evaluation: steps/s, latest score and value error."""
 
-    def __init__(self, out=sys.stdout) -> None:
-        self.out = out
+    def __init__(self, out: Any = None) -> None:
+        self.out = out if out is not None else sys.stdout
         self.score: tuple[int, float | None] | None = None
         self.value_error: tuple[int, float | None] | None = None
         self.noisy: dict[float, float | None] = {}

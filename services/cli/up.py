@@ -68,7 +68,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         print(f"a2pr up: {exc}", file=sys.stderr)
         return 1
     stop = threading.Event()
-    install_stop_signals(stop)
+    restore_signals = install_stop_signals(stop)
     print(f"learner   {server.address}  (root {server.handler.root_dir})", flush=True)
     if server.metrics_url:
         print(f"metrics   {server.metrics_url}", flush=True)
@@ -119,6 +119,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         if evaluator is not None:
             evaluator.join(timeout=30)
         server.stop()
+        restore_signals()
     return code
 
 
