@@ -20,6 +20,15 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import torch
+
+from a2pr_core.checkpoint import checkpoint_path, list_checkpoints
+from a2pr_core.config import ALGORITHMS, ConfigError, TrainConfig, config_to_dict, resolve_algo_config
+from a2pr_core.data import load_dataset
+from a2pr_core.data.factory import catalog
+from a2pr_core.data.paths import default_data_dir
+from a2pr_core.envs.tasks import parse_task
+from a2pr_core.training import Trainer
 from services.learner.registry import RunRegistry
 from services.learner.streams import CHUNK_SIZE, Broadcaster, CheckpointSignal, checkpoint_chunks
 from services.records import (
@@ -147,8 +156,6 @@ class LearnerHandler:
         poll_s: float = 0.5,
         trainer_factory: Callable[..., Any] | None = None,
     ) -> None:
-        from a2pr_core.data.paths import default_data_dir
-
         self.root_dir = Path(root_dir).resolve()
         self.data_dir = Path(data_dir).resolve() if data_dir is not None else default_data_dir().resolve()
         self.runs_dir = self.root_dir / "runs"
@@ -178,9 +185,6 @@ class LearnerHandler:
 
     def validate_spec(self, spec: TrainingSpec) -> ResolvedSpec:
         """Check every field of ``spec``; raise InvalidArgument/NotFound naming it."""
-        from a2pr_core.config import ALGORITHMS, ConfigError, TrainConfig, config_to_dict, resolve_algo_config
-        from a2pr_core.envs.tasks import parse_task
-
         if not isinstance(spec.algorithm, str) or spec.algorithm.lower() not in ALGORITHMS:
             raise InvalidArgument(
                 "spec.algorithm", f"unknown algorithm {_short(spec.algorithm)}; accepted: {list(ALGORITHMS)}"
@@ -256,10 +260,6 @@ class LearnerHandler:
         if name.lower().endswith(_DATASET_SUFFIXES):
             raise NotFound(field, f"no dataset file {name!r} in the learner's data directory")
         try:
-            from a2pr_core.data.factory import catalog
-        except ImportError:
-            raise NotFound(field, f"no dataset {name!r} in the learner's data directory") from None
-        try:
             path = Path(catalog.dataset_path(name, self.data_dir))
         except (ValueError, KeyError, FileNotFoundError):
             raise NotFound(
@@ -273,8 +273,6 @@ class LearnerHandler:
 
     def start_training(self, spec: TrainingSpec) -> RunInfo:
         resolved = self.validate_spec(spec)
-        from a2pr_core.config import config_to_dict
-
         with self._lock:
             if self._closing.is_set():
                 raise ResourceExhausted("server", "the learner is shutting down")
@@ -294,8 +292,6 @@ class LearnerHandler:
 
     def resume_interrupted(self) -> list[str]:
         """Restart every INTERRUPTED run from its newest checkpoint; returns their ids."""
-        from a2pr_core.config import TrainConfig
-
         runs, _ = self.registry.list(states=[RunState.INTERRUPTED], limit=MAX_PAGE_SIZE)
         resumed = []
         for run in runs:
@@ -332,14 +328,10 @@ class LearnerHandler:
             self.metrics.active_runs.inc()
 
     def _train(self, active: _ActiveRun, cfg: Any, dataset_source: str, evaluate: bool) -> None:
-        import torch
-
         torch.set_num_threads(1)
         run_id = active.run_id
         state, error = RunState.FAILED, ""
         try:
-            from a2pr_core.data import load_dataset
-            from a2pr_core.envs.tasks import parse_task
 
             dataset = load_dataset(
                 dataset_source,
@@ -351,10 +343,7 @@ class LearnerHandler:
                 state = RunState.INTERRUPTED if active.shutting_down else RunState.STOPPED
                 return
             self._set_state(active, RunState.RUNNING)
-            if self._trainer_factory is not None:
-                trainer_factory = self._trainer_factory
-            else:
-                from a2pr_core.training import Trainer as trainer_factory
+            trainer_factory = self._trainer_factory or Trainer
             trainer = trainer_factory(
                 cfg, dataset, self.run_dir(run_id), callbacks=[_RunCallbacks(self, active, cfg.steps)], evaluate=evaluate
             )
@@ -541,8 +530,6 @@ class LearnerHandler:
         is_active: Callable[[], bool] = lambda: True,
     ) -> Iterator[CheckpointChunk]:
         """The run's checkpoint files with step >= from_step as chunks (see learner.proto)."""
-        from a2pr_core.checkpoint import list_checkpoints
-
         run = self._get(run_id)
         _check_int("from_step", from_step, minimum=0, maximum=self.max_steps)
         ckpt_dir = self.run_dir(run_id) / "checkpoints"
@@ -626,8 +613,6 @@ class LearnerHandler:
         return recorded, duplicates
 
     def _note_checkpoint_time(self, run_id: str, step: int, sink: PrometheusSink) -> None:
-        from a2pr_core.checkpoint import checkpoint_path
-
         try:
             sink.checkpoint_written_at(step, checkpoint_path(self.run_dir(run_id) / "checkpoints", step).stat().st_mtime)
         except OSError:

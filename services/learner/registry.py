@@ -18,7 +18,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from services.records import EvalResult, RunInfo, RunState, TrainingSpec, sigma_key
+from services.records import EvalResult, RunInfo, RunState, TrainingSpec
 
 SCHEMA_VERSION = 1
 
