@@ -1,0 +1,336 @@
+"""Suite reports: the paper's table format, reliable aggregates, figures, claims, RESULTS.md.
+
+Table cells are the normalized score's mean and standard error over the final 10 evaluations
+and all seeds (the paper's main table); the best evaluation is a separate column. Aggregates
+over tasks x seeds use rliable's stratified bootstrap (95% intervals for mean, median, IQM and
+optimality gap) and performance profiles.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from a2pr_core.experiments.suites import SUITES, Profile, Suite
+
+
+def load_results(root: Path, suite: Suite, profile: Profile) -> list[dict[str, Any]]:
+    base = Path(root) / suite.name / profile.name
+    out = []
+    for res in sorted(base.glob("*/*/s*/result.json")):
+        rec = json.loads(res.read_text())
+        rec["_dir"] = str(res.parent)
+        rec["_evals"] = [json.loads(x) for x in (res.parent / "evals.jsonl").read_text().splitlines() if x.strip()]
+        out.append(rec)
+    return out
+
+
+def _final10(rec: dict[str, Any], kind: str = "returns", sigma: float | None = None) -> list[float]:
+    vals = [e["metrics"]["normalized_score"] for e in rec["_evals"]
+            if e["kind"] == kind and (sigma is None or e["noise_sigma"] == sigma)]
+    return vals[-10:]
+
+
+def mean_se(values: Sequence[float]) -> tuple[float, float]:
+    v = np.asarray(values, dtype=float)
+    if len(v) == 0:
+        return math.nan, math.nan
+    se = float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else 0.0
+    return float(v.mean()), se
+
+
+def score_table(results: list[dict[str, Any]], kind: str = "returns", sigma: float | None = None) -> dict[tuple[str, str], dict[str, float]]:
+    """(task, arm) -> mean, se over final-10 evaluations x seeds, best evaluation, seeds."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for r in results:
+        groups[(r["task"], r["arm"])].append(r)
+    table = {}
+    for key, recs in groups.items():
+        pooled = [x for r in recs for x in _final10(r, kind, sigma)]
+        m, se = mean_se(pooled)
+        best = [max((e["metrics"]["normalized_score"] for e in r["_evals"] if e["kind"] == "returns"), default=math.nan) for r in recs]
+        table[key] = {"mean": m, "se": se, "best": float(np.nanmean(best)) if best else math.nan, "seeds": len(recs)}
+    return table
+
+
+def aggregates(results: list[dict[str, Any]], reps: int = 2000, seed: int = 0) -> dict[str, dict[str, Any]]:
+    """Per arm: mean, median, IQM and optimality gap over tasks x seeds with 95% stratified
+    bootstrap intervals (rliable). Scores are normalized scores / 100."""
+    import rliable.library as rly
+    import rliable.metrics as rm
+
+    tasks = sorted({r["task"] for r in results})
+    arms = sorted({r["arm"] for r in results})
+    matrices: dict[str, np.ndarray] = {}
+    for arm in arms:
+        per_task = []
+        for task in tasks:
+            recs = sorted((r for r in results if r["arm"] == arm and r["task"] == task), key=lambda r: r["seed"])
+            per_task.append([np.mean(_final10(r)) / 100.0 for r in recs])
+        n = min(len(x) for x in per_task) if per_task else 0
+        if n:
+            matrices[arm] = np.array([x[:n] for x in per_task]).T  # (seeds, tasks)
+    if not matrices:
+        return {}
+
+    def agg(x: np.ndarray) -> np.ndarray:
+        return np.array([rm.aggregate_mean(x), rm.aggregate_median(x), rm.aggregate_iqm(x), rm.aggregate_optimality_gap(x)])
+
+    np.random.seed(seed)
+    point, ci = rly.get_interval_estimates(matrices, agg, reps=reps)
+    names = ("mean", "median", "iqm", "optimality_gap")
+    return {arm: {n: {"value": float(point[arm][i]), "ci": [float(ci[arm][0][i]), float(ci[arm][1][i])]}
+                  for i, n in enumerate(names)} | {"matrix": matrices[arm].tolist()} for arm in matrices}
+
+
+# ---------------------------------------------------------------------------------------------
+# Figures
+# ---------------------------------------------------------------------------------------------
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def learning_curves(results: list[dict[str, Any]], out_png: Path, title: str) -> Path:
+    plt = _plt()
+    tasks = sorted({r["task"] for r in results})
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.4), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for arm in sorted({r["arm"] for r in results}):
+            curves = []
+            for r in results:
+                if r["task"] == task and r["arm"] == arm:
+                    pts = [(e["step"], e["metrics"]["normalized_score"]) for e in r["_evals"] if e["kind"] == "returns"]
+                    curves.append(pts)
+            if not curves:
+                continue
+            n = min(len(c) for c in curves)
+            steps = np.array([p[0] for p in curves[0][:n]])
+            ys = np.array([[p[1] for p in c[:n]] for c in curves])
+            m = ys.mean(0)
+            se = ys.std(0, ddof=1) / np.sqrt(len(ys)) if len(ys) > 1 else np.zeros_like(m)
+            ax.plot(steps, m, label=arm)
+            ax.fill_between(steps, m - se, m + se, alpha=0.25)
+        ax.set_title(task)
+        ax.set_xlabel("gradient steps")
+        ax.set_ylabel("normalized score")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
+def value_curves(results: list[dict[str, Any]], out_png: Path, title: str) -> Path:
+    """Critic's Q estimate (solid) against the Monte-Carlo true value (dashed), per arm."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for i, arm in enumerate(sorted({r["arm"] for r in results})):
+        rows = [[(e["step"], e["metrics"]["q_estimate_mean"], e["metrics"]["mc_true_mean"]) for e in r["_evals"] if e["kind"] == "value"]
+                for r in results if r["arm"] == arm]
+        rows = [x for x in rows if x]
+        if not rows:
+            continue
+        n = min(len(x) for x in rows)
+        a = np.array([x[:n] for x in rows])
+        color = f"C{i}"
+        ax.plot(a[0, :, 0], a[:, :, 1].mean(0), color=color, label=f"{arm} Q estimate")
+        ax.plot(a[0, :, 0], a[:, :, 2].mean(0), color=color, linestyle="--", label=f"{arm} Monte-Carlo true")
+    ax.set_xlabel("gradient steps")
+    ax.set_ylabel("value")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
+def noise_bars(results: list[dict[str, Any]], out_png: Path, title: str) -> Path:
+    plt = _plt()
+    arms = sorted({r["arm"] for r in results})
+    sigmas = sorted({e["noise_sigma"] for r in results for e in r["_evals"] if e["kind"] == "noisy"})
+    fig, ax = plt.subplots(figsize=(5, 3.4))
+    width = 0.8 / (1 + len(sigmas))
+    for j, (label, kind, sigma) in enumerate([("clean", "returns", None)] + [(f"sigma={s:g}", "noisy", s) for s in sigmas]):
+        means = [mean_se([x for r in results if r["arm"] == a for x in _final10(r, kind, sigma)]) for a in arms]
+        ax.bar(np.arange(len(arms)) + j * width, [m for m, _ in means], width, yerr=[s for _, s in means], label=label)
+    ax.set_xticks(np.arange(len(arms)) + width * len(sigmas) / 2, arms)
+    ax.set_ylabel("normalized score")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
+def maze_figure(results: list[dict[str, Any]], out_png: Path, title: str) -> Path:
+    from a2pr_core.data.factory.plot import plot_maze_trajectories
+
+    trajs, colors = [], []
+    palette = {"a2pr": "#d62728", "td3bc": "#1f77b4"}
+    for r in results:
+        path = Path(r["_dir"]) / "trajectories.json"
+        if path.is_file():
+            for t in json.loads(path.read_text())["trajectories"]:
+                trajs.append(np.asarray(t))
+                colors.append(palette.get(r["arm"], "#7f7f7f"))
+    return plot_maze_trajectories(trajs, out_png, title + " (red: A2PR, blue: TD3+BC)", colors=colors)
+
+
+def performance_profiles(agg: dict[str, dict[str, Any]], out_png: Path, title: str) -> Path:
+    import rliable.library as rly
+
+    plt = _plt()
+    matrices = {arm: np.asarray(v["matrix"]) for arm, v in agg.items()}
+    taus = np.linspace(-0.1, 1.2, 60)
+    profiles, cis = rly.create_performance_profile(matrices, taus, reps=500)
+    fig, ax = plt.subplots(figsize=(5, 3.4))
+    for arm, prof in profiles.items():
+        ax.plot(taus, prof, label=arm)
+        ax.fill_between(taus, cis[arm][0], cis[arm][1], alpha=0.2)
+    ax.set_xlabel("normalized score / 100 (tau)")
+    ax.set_ylabel("fraction of runs with score > tau")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
+# ---------------------------------------------------------------------------------------------
+# Claims and the markdown report
+# ---------------------------------------------------------------------------------------------
+
+def check_claim(suite: Suite, results: list[dict[str, Any]]) -> tuple[str, str]:
+    """('holds' | 'fails' | 'n/a', the numbers behind the verdict)."""
+    table = score_table(results)
+    tasks = sorted({r["task"] for r in results})
+
+    def score(task: str, arm: str) -> float:
+        return table.get((task, arm), {}).get("mean", math.nan)
+
+    if suite.name == "maze":
+        shares = {}
+        for arm in ("a2pr", "td3bc"):
+            goals = [g for r in results if r["arm"] == arm and (Path(r["_dir"]) / "trajectories.json").is_file()
+                     for g in json.loads((Path(r["_dir"]) / "trajectories.json").read_text())["goals"]]
+            shares[arm] = goals.count(0) / len(goals) if goals else math.nan
+        ok = shares["a2pr"] >= 0.8 and shares["td3bc"] <= 0.3
+        return ("holds" if ok else "fails",
+                f"reward-4 goal reached: A2PR {shares['a2pr']:.0%}, TD3+BC {shares['td3bc']:.0%} of final-evaluation episodes")
+    if suite.name == "mixed":
+        parts, ok = [], True
+        for t in tasks:
+            a, b, c = score(t, "a2pr"), score(t, "td3bc"), score(t, "iql")
+            ok &= a >= 1.5 * b and a > c
+            parts.append(f"{t}: A2PR {a:.1f}, TD3+BC {b:.1f}, IQL {c:.1f}")
+        return ("holds" if ok else "fails", "; ".join(parts))
+    if suite.name == "locomotion":
+        sel = [t for t in tasks if t.endswith("-random") or t.endswith("-medium-replay")]
+        ok = all(score(t, "a2pr") >= score(t, "td3bc") for t in sel)
+        return ("holds" if ok else "fails", "; ".join(f"{t}: A2PR {score(t, 'a2pr'):.1f} vs TD3+BC {score(t, 'td3bc'):.1f}" for t in sel))
+    if suite.name == "value":
+        err = {arm: np.mean([r.get("value_abs_error_mean", math.nan) for r in results if r["arm"] == arm])
+               for arm in sorted({r["arm"] for r in results})}
+        ok = err.get("a2pr", math.inf) <= err.get("td3bc", -math.inf)
+        return ("holds" if ok else "fails", ", ".join(f"{a} mean |Q - MC| {e:.2f}" for a, e in err.items()))
+    if suite.name == "noise":
+        sigma = suite.noise_sigmas[0]
+        t = score_table(results, "noisy", sigma)
+        a = np.nanmean([v["mean"] for (task, arm), v in t.items() if arm == "a2pr"])
+        b = np.nanmean([v["mean"] for (task, arm), v in t.items() if arm == "td3bc"])
+        return ("holds" if a >= b else "fails", f"under sigma={sigma:g}: A2PR {a:.1f} vs TD3+BC {b:.1f}")
+    if suite.name == "ablation":
+        full = np.nanmean([score(t, "a2pr") for t in tasks])
+        others = {arm: np.nanmean([score(t, arm) for t in tasks]) for arm in sorted({r["arm"] for r in results}) if arm != "a2pr"}
+        ok = all(full >= v for v in others.values())
+        return ("holds" if ok else "fails", f"full A2PR {full:.1f}; " + ", ".join(f"{a} {v:.1f}" for a, v in others.items()))
+    if suite.name == "threshold":
+        by = {arm: np.nanmean([score(t, arm) for t in tasks]) for arm in sorted({r["arm"] for r in results})}
+        best = max(by.values())
+        zero = by.get("eps+0", math.nan)
+        ok = zero >= best - 2 * max(table.get((tasks[0], "eps+0"), {}).get("se", 0.0), 1e-9)
+        return ("holds" if ok else "fails", ", ".join(f"{a} {v:.1f}" for a, v in by.items()))
+    return ("n/a", "; ".join(f"{t}/{a}: {v['mean']:.1f}" for (t, a), v in sorted(table.items())))
+
+
+def suite_markdown(suite: Suite, profile: Profile, results: list[dict[str, Any]], figures_dir: Path,
+                   commit: str, command: str, reps: int = 2000, rel: str | None = None) -> str:
+    rel = rel if rel is not None else figures_dir.name
+    lines = [f"## `{suite.name}` — {suite.reproduces}", "",
+             f"Profile `{profile.name}`, commit `{commit}`, command `{command}`. "
+             f"{len(results)} runs.", ""]
+    if not results:
+        return "\n".join(lines + ["No finished runs yet.", ""])
+    verdict, numbers = check_claim(suite, results)
+    lines += [f"**Claim**: {suite.claim}. **Verdict: {verdict}** — {numbers}.", ""]
+    table = score_table(results)
+    tasks = sorted({t for t, _ in table})
+    arms = sorted({a for _, a in table})
+    lines.append("| task | " + " | ".join(f"{a} (final 10)" for a in arms) + " | " + " | ".join(f"{a} best" for a in arms) + " |")
+    lines.append("|---" * (1 + 2 * len(arms)) + "|")
+    for t in tasks:
+        cells = [f"{table[(t, a)]['mean']:.1f} ± {table[(t, a)]['se']:.1f} (n={table[(t, a)]['seeds']})" if (t, a) in table else "—" for a in arms]
+        bests = [f"{table[(t, a)]['best']:.1f}" if (t, a) in table else "—" for a in arms]
+        lines.append(f"| {t} | " + " | ".join(cells) + " | " + " | ".join(bests) + " |")
+    lines.append("")
+    agg = aggregates(results, reps=reps)
+    if agg:
+        lines += ["Aggregates over tasks x seeds (normalized score / 100, 95% stratified-bootstrap CI, rliable):", "",
+                  "| arm | mean | median | IQM | optimality gap |", "|---|---|---|---|---|"]
+        for arm, v in agg.items():
+            lines.append(f"| {arm} | " + " | ".join(
+                f"{v[k]['value']:.3f} [{v[k]['ci'][0]:.3f}, {v[k]['ci'][1]:.3f}]" for k in ("mean", "median", "iqm", "optimality_gap")) + " |")
+        lines.append("")
+    figs = [learning_curves(results, figures_dir / f"{suite.name}_curves.png", f"{suite.name} ({profile.name}, {commit})")]
+    if agg:
+        figs.append(performance_profiles(agg, figures_dir / f"{suite.name}_profiles.png", f"{suite.name} performance profiles"))
+    if any(e["kind"] == "value" for r in results for e in r["_evals"]):
+        figs.append(value_curves(results, figures_dir / f"{suite.name}_value.png", f"{suite.name}: Q estimate vs Monte-Carlo true Q ({commit})"))
+    if suite.noise_sigmas:
+        figs.append(noise_bars(results, figures_dir / f"{suite.name}_noise.png", f"{suite.name}: clean vs noisy ({commit})"))
+    if suite.record_trajectories:
+        figs.append(maze_figure(results, figures_dir / f"{suite.name}_trajectories.png", f"maze final evaluations ({commit})"))
+    lines += [" ".join(f"![{p.stem}]({rel}/{p.name})" for p in figs), ""]
+    return "\n".join(lines)
+
+
+def write_report(root: Path, profile: Profile, out_md: Path, figures_dir: Path, commit: str,
+                 suites: Sequence[str] | None = None, reps: int = 2000) -> Path:
+    names = list(suites or SUITES)
+    from a2pr_core.data.paths import atomic_path
+
+    parts = ["# a2pr results", "",
+             "Numbers measured by `a2pr suite run` on a2pr's own D4RL-style datasets (see docs/datasets.md) "
+             "and written by `a2pr suite report`. Normalized scores use each dataset's reference scores. "
+             "Table cells: mean ± standard error over the final 10 evaluations and all seeds; best evaluation separately.", ""]
+    for name in names:
+        suite = SUITES[name]
+        results = load_results(root, suite, profile)
+        cmd = f"a2pr suite run {name} --profile {profile.name}"
+        rel = os.path.relpath(figures_dir, out_md.parent)
+        parts.append(suite_markdown(suite, profile, results, figures_dir, commit, cmd, reps=reps, rel=rel))
+    text = "\n".join(parts)
+    with atomic_path(out_md) as tmp:
+        tmp.write_text(text)
+    return out_md

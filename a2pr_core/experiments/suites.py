@@ -1,0 +1,157 @@
+"""Suite definitions: grids of arm (algorithm + overrides) x task x seed, per profile.
+
+Definitions are data. A suite names the paper's figure or table it reproduces and the claim
+it tests; the report checks the claim on whatever numbers the runs produced.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from a2pr_core.config import TrainConfig
+
+
+@dataclass(frozen=True)
+class Profile:
+    """How big every run of a suite is."""
+
+    name: str
+    steps: int
+    seeds: tuple[int, ...]
+    dataset_size: int | None  # None: the factory default (1M like D4RL; mixed 100k; maze 100k)
+    eval_every: int
+    eval_episodes: int
+    mc_states: int
+
+
+PROFILES: dict[str, Profile] = {
+    # Sized so that each suite fits in about an hour on a 2-core machine (see RESULTS.md for
+    # what such short runs can and cannot show).
+    "quick": Profile("quick", steps=10_000, seeds=(0, 1, 2), dataset_size=100_000, eval_every=1_000,
+                     eval_episodes=5, mc_states=5),
+    # The paper's protocol: 1M steps, 5 seeds, 1M-transition datasets, evaluation every 5k steps.
+    "paper": Profile("paper", steps=1_000_000, seeds=(0, 1, 2, 3, 4), dataset_size=None, eval_every=5_000,
+                     eval_episodes=10, mc_states=10),
+}
+
+
+@dataclass(frozen=True)
+class Arm:
+    """One compared method: an algorithm and its overrides, under a label."""
+
+    label: str
+    algo: str
+    overrides: tuple[tuple[str, Any], ...] = ()
+
+
+@dataclass(frozen=True)
+class Suite:
+    name: str
+    reproduces: str
+    claim: str
+    arms: tuple[Arm, ...]
+    tasks: tuple[str, ...]
+    # Multiplies the profile's steps in the quick profile only (cheap suites run longer).
+    quick_steps_factor: float = 1.0
+    noise_sigmas: tuple[float, ...] = ()
+    record_trajectories: bool = False
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def cells(self, profile: Profile) -> list["Cell"]:
+        steps = profile.steps
+        if profile.name == "quick":
+            steps = max(1000, int(steps * self.quick_steps_factor))
+        return [
+            Cell(self.name, arm, task, seed, steps, profile, self.noise_sigmas)
+            for task in self.tasks
+            for arm in self.arms
+            for seed in profile.seeds
+        ]
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One training run of a suite."""
+
+    suite: str
+    arm: Arm
+    task: str
+    seed: int
+    steps: int
+    profile: Profile
+    noise_sigmas: tuple[float, ...] = ()
+
+    @property
+    def key(self) -> str:
+        return f"{self.arm.label}/{self.task}/s{self.seed}"
+
+    def train_config(self) -> TrainConfig:
+        p = self.profile
+        return TrainConfig(
+            algo=self.arm.algo,
+            task=self.task,
+            dataset=self.task,
+            steps=self.steps,
+            seed=self.seed,
+            eval_every=min(p.eval_every, self.steps),
+            eval_episodes=p.eval_episodes,
+            checkpoint_every=max(p.eval_every, self.steps // 4),
+            log_every=min(1000, self.steps),
+            mc_states=p.mc_states,
+            noise_sigmas=self.noise_sigmas,
+            keep_checkpoints=2,
+            overrides=dict(self.arm.overrides),
+        )
+
+
+A2PR = Arm("a2pr", "a2pr")
+TD3BC = Arm("td3bc", "td3bc")
+IQL = Arm("iql", "iql")
+_ENVS = ("hopper", "halfcheetah", "walker2d")
+
+SUITES: dict[str, Suite] = {
+    s.name: s
+    for s in (
+        Suite("maze", "the paper's multiple-target maze trajectory figure",
+              "A2PR reaches the reward-4 goal in >= 80% of final-evaluation episodes; TD3+BC in <= 30%",
+              (A2PR, TD3BC), ("maze",), quick_steps_factor=1.0, record_trajectories=True),
+        Suite("mixed", "the paper's mixed low-quality dataset figure (99% random + 1% expert)",
+              "A2PR's normalized score >= 1.5x TD3+BC's and > IQL's on each environment",
+              (A2PR, TD3BC, IQL), tuple(f"{e}-mixed" for e in _ENVS), quick_steps_factor=0.5),
+        Suite("locomotion", "the paper's main D4RL table",
+              "on medium-replay and random, A2PR >= TD3+BC on each environment",
+              (A2PR, TD3BC),
+              tuple(f"{e}-{k}" for e in _ENVS for k in ("random", "medium", "medium-replay", "medium-expert")),
+              quick_steps_factor=0.2),
+        Suite("ablation", "the paper's ablation figure", "full A2PR >= each ablation",
+              (A2PR, Arm("without-epbl", "a2pr", (("use_epbl", False),)),
+               Arm("base-vae", "a2pr", (("advantage_weighted_vae", False),)),
+               Arm("without-aapc", "a2pr", (("use_aapc", False),))),
+              ("halfcheetah-medium",), quick_steps_factor=0.5),
+        Suite("threshold", "the paper's advantage-threshold table", "eps_A = 0 is among the best thresholds",
+              tuple(Arm(f"eps{e:+g}", "a2pr", (("advantage_threshold", e),)) for e in (-0.5, -0.1, 0.0, 0.1, 0.5)),
+              ("halfcheetah-medium",), quick_steps_factor=0.4),
+        Suite("value", "the paper's value-estimation figure",
+              "A2PR's mean absolute value-estimation error <= TD3+BC's",
+              (A2PR, TD3BC, IQL), ("halfcheetah-medium",), quick_steps_factor=0.7),
+        Suite("noise", "the paper's noisy-state appendix", "A2PR under noise >= TD3+BC under noise",
+              (A2PR, TD3BC), ("halfcheetah-medium",), quick_steps_factor=1.0, noise_sigmas=(1.0,)),
+        Suite("official-vs-paper", "what the variant switch costs",
+              "reported, not a claim of the paper",
+              (A2PR, Arm("a2pr-paper-variant", "a2pr", (("variant", "paper"),))),
+              ("hopper-medium-replay", "halfcheetah-medium"), quick_steps_factor=0.5),
+    )
+}
+
+
+def get_suite(name: str) -> Suite:
+    if name not in SUITES:
+        raise ValueError(f"suite: unknown suite {name!r}; accepted: {sorted(SUITES)}")
+    return SUITES[name]
+
+
+def get_profile(name: str) -> Profile:
+    if name not in PROFILES:
+        raise ValueError(f"profile: unknown profile {name!r}; accepted: {sorted(PROFILES)}")
+    return PROFILES[name]

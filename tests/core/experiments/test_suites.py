@@ -1,0 +1,75 @@
+"""Suites: every cell is a valid run config, runs resume, the report computes the paper's
+statistics and checks the claims on whatever the runs produced."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from a2pr_core.experiments import report
+from a2pr_core.experiments.runner import run_suite
+from a2pr_core.experiments.suites import PROFILES, SUITES, get_suite
+
+
+@pytest.mark.parametrize("name", sorted(SUITES))
+@pytest.mark.parametrize("profile", sorted(PROFILES))
+def test_every_cell_is_a_valid_training_config(name, profile):
+    cells = SUITES[name].cells(PROFILES[profile])
+    assert len({c.key for c in cells}) == len(cells)
+    assert len({c.seed for c in cells}) >= 3
+    for c in cells:
+        cfg = c.train_config()
+        assert cfg.steps == c.steps and cfg.algo_config() is not None
+
+
+def test_paper_profile_is_the_papers_protocol():
+    p = PROFILES["paper"]
+    assert (p.steps, p.seeds, p.eval_every, p.eval_episodes) == (1_000_000, (0, 1, 2, 3, 4), 5000, 10)
+
+
+def test_mean_se_and_table_by_hand():
+    m, se = report.mean_se([1.0, 2.0, 3.0])
+    assert m == 2.0 and se == pytest.approx(1.0 / np.sqrt(3))
+    recs = [
+        {"task": "t", "arm": "a", "seed": s, "_evals": [
+            {"kind": "returns", "step": i, "noise_sigma": 0.0, "metrics": {"normalized_score": float(v)}}
+            for i, v in enumerate(vals)]}
+        for s, vals in enumerate([[0, 50] + [10] * 10, [0] + [20] * 10])
+    ]
+    table = report.score_table(recs)
+    # final 10 of each seed: ten 10s and ten 20s -> mean 15; best: mean of (50, 20)
+    assert table[("t", "a")]["mean"] == pytest.approx(15.0)
+    assert table[("t", "a")]["best"] == pytest.approx(35.0)
+
+
+def test_tiny_maze_suite_runs_resumes_and_reports(tmp_path, monkeypatch):
+    monkeypatch.setenv("A2PR_DATA_DIR", str(tmp_path / "data"))
+    suite = get_suite("maze")
+    profile = replace(PROFILES["quick"], steps=200, seeds=(0,), dataset_size=3000, eval_every=100,
+                      eval_episodes=2, mc_states=2)
+    cells = [replace(c, steps=200) for c in suite.cells(profile)]
+    results = run_suite(suite, profile, tmp_path / "suites", cells=cells)
+    assert {r["algo"] for r in results} == {"a2pr", "td3bc"}
+    for r in results:
+        assert r["steps"] == 200 and np.isfinite(r["final_score"]) and "goal_shares" in r
+        assert sum(r["goal_shares"].values()) == pytest.approx(1.0)
+    marker = {r["arm"]: (Path(tmp_path / "suites" / "maze" / "quick" / r["arm"] / "maze" / "s0") / "result.json").stat().st_mtime_ns
+              for r in results}
+    again = run_suite(suite, profile, tmp_path / "suites", cells=cells)  # finished cells are not rerun
+    assert len(again) == 2
+    for r in again:
+        assert (tmp_path / "suites" / "maze" / "quick" / r["arm"] / "maze" / "s0" / "result.json").stat().st_mtime_ns == marker[r["arm"]]
+    out = report.write_report(tmp_path / "suites", profile, tmp_path / "RESULTS.md", tmp_path / "docs" / "results",
+                              "abc1234", ["maze"], reps=50)
+    text = out.read_text()
+    assert "Verdict:" in text and "abc1234" in text and "a2pr suite run maze --profile quick" in text
+    assert "| maze |" in text and "IQM" in text
+    for fig in ("maze_curves.png", "maze_trajectories.png", "maze_value.png", "maze_profiles.png"):
+        assert (tmp_path / "docs" / "results" / fig).stat().st_size > 1000
+        assert f"docs/results/{fig}" in text
+    traj = json.loads((tmp_path / "suites" / "maze" / "quick" / "a2pr" / "maze" / "s0" / "trajectories.json").read_text())
+    assert len(traj["trajectories"]) == len(traj["goals"]) == 20
