@@ -1,0 +1,61 @@
+# syntax=docker/dockerfile:1
+# One image for the learner, the Ray head (with the evaluator driver) and Ray workers.
+#
+#   docker build -f deploy/Dockerfile -t a2pr:cpu .                             # CPU (default)
+#   docker build -f deploy/Dockerfile --build-arg TORCH_VARIANT=cuda -t a2pr:cuda .
+#
+# TORCH_VARIANT=cpu installs torch's CPU-only wheel (small image); cuda installs the default
+# Linux wheel, which bundles the CUDA runtime (run with the NVIDIA container toolkit; see
+# deploy/docker-compose.gpu.yml). Every other dependency is pyproject.toml's pins.
+# The container's role is its command (docker-compose.yml): the commands docs/deploy.md documents.
+
+ARG PYTHON_VERSION=3.12
+
+FROM python:${PYTHON_VERSION}-slim AS build
+ARG TORCH_VARIANT=cpu
+ARG TORCH_CPU_INDEX=https://download.pytorch.org/whl/cpu
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+RUN python -m venv /opt/a2pr && /opt/a2pr/bin/pip install --upgrade pip
+WORKDIR /src
+# Dependencies first (a layer that survives code changes): torch of the chosen variant, then
+# the rest of pyproject.toml's list.
+COPY pyproject.toml ./
+RUN set -eu; \
+    torch_pin="$(python -c 'import tomllib; print(next(d for d in tomllib.load(open("pyproject.toml","rb"))["project"]["dependencies"] if d.startswith("torch")))')"; \
+    case "$TORCH_VARIANT" in \
+      cpu)  /opt/a2pr/bin/pip install --index-url "$TORCH_CPU_INDEX" "$torch_pin" ;; \
+      cuda) /opt/a2pr/bin/pip install "$torch_pin" ;; \
+      *)    echo "TORCH_VARIANT: expected cpu or cuda, got '$TORCH_VARIANT'" >&2; exit 2 ;; \
+    esac; \
+    python -c 'import tomllib; print("\n".join(tomllib.load(open("pyproject.toml","rb"))["project"]["dependencies"]))' > /tmp/requirements.txt; \
+    /opt/a2pr/bin/pip install -r /tmp/requirements.txt
+COPY a2pr_core ./a2pr_core
+COPY services ./services
+COPY proto ./proto
+COPY README.md ./
+RUN /opt/a2pr/bin/pip install --no-deps . && /opt/a2pr/bin/a2pr --help > /dev/null
+
+FROM python:${PYTHON_VERSION}-slim AS runtime
+ARG TORCH_VARIANT=cpu
+LABEL org.opencontainers.image.title="a2pr" \
+      org.opencontainers.image.description="A2PR offline RL: gRPC learner, Ray evaluators, MCAP and Prometheus telemetry" \
+      ai.a2pr.torch-variant="${TORCH_VARIANT}"
+# One thread per torch process (evaluator actors are one CPU each); passive OpenMP waits.
+ENV PATH=/opt/a2pr/bin:$PATH \
+    PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 \
+    OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OMP_WAIT_POLICY=PASSIVE \
+    A2PR_LEARNER_ROOT=/data/runs A2PR_DATA_DIR=/data/datasets \
+    RAY_USAGE_STATS_ENABLED=0
+COPY --from=build /opt/a2pr /opt/a2pr
+COPY deploy/entrypoint.sh deploy/healthcheck.py /opt/a2pr/deploy/
+RUN useradd --create-home --uid 1000 a2pr \
+    && mkdir -p /data/runs /data/datasets \
+    && chown -R a2pr:a2pr /data \
+    && chmod 0755 /opt/a2pr/deploy/entrypoint.sh
+USER a2pr
+WORKDIR /home/a2pr
+VOLUME ["/data/runs", "/data/datasets"]
+# gRPC, learner /metrics, evaluator /metrics, Ray GCS, Ray dashboard, Ray metrics export.
+EXPOSE 50051 9101 9102 6379 8265 8080
+ENTRYPOINT ["/opt/a2pr/deploy/entrypoint.sh"]
+CMD ["a2pr", "--help"]

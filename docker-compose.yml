@@ -1,0 +1,165 @@
+# The a2pr stack: learner, Ray head (+ the evaluator driver), Ray workers, Prometheus, Grafana.
+#
+#   docker compose up --build                         # then Grafana on http://127.0.0.1:3000
+#   docker compose up --build --scale ray-worker=4    # more evaluator capacity
+#   docker compose run --rm learner a2pr submit --learner learner:50051 --task hopper-medium-replay
+#
+# Every container's command is a command docs/deploy.md documents for a machine without Docker.
+# Published ports bind ${A2PR_BIND_ADDRESS:-127.0.0.1}: only this machine reaches them unless you
+# set A2PR_BIND_ADDRESS (read docs/deploy.md's security note first). No secret lives here.
+# GPU training: docker compose -f docker-compose.yml -f deploy/docker-compose.gpu.yml up --build
+
+x-a2pr-image: &a2pr-image
+  image: a2pr:${A2PR_TORCH_VARIANT:-cpu}
+  build:
+    context: .
+    dockerfile: deploy/Dockerfile
+    args:
+      TORCH_VARIANT: ${A2PR_TORCH_VARIANT:-cpu}
+  restart: unless-stopped
+  init: true
+
+services:
+  learner:
+    <<: *a2pr-image
+    command:
+      - a2pr
+      - learner
+      - serve
+      - --host=0.0.0.0
+      - --port=50051
+      - --metrics-port=9101
+      - --root=/data/runs
+      - --data-dir=/data/datasets
+    ports:
+      - "${A2PR_BIND_ADDRESS:-127.0.0.1}:${A2PR_LEARNER_PORT:-50051}:50051"
+    expose:
+      - "9101"
+    volumes:
+      - runs:/data/runs
+      - datasets:/data/datasets
+    healthcheck:
+      test: ["CMD", "python", "/opt/a2pr/deploy/healthcheck.py", "127.0.0.1:50051"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+      start_period: 30s
+    # Runs checkpoint and become INTERRUPTED on SIGTERM; they resume on the next start.
+    stop_grace_period: 60s
+
+  ray-head:
+    <<: *a2pr-image
+    command:
+      - ray-head
+      - --port=6379
+      - --num-cpus=${RAY_HEAD_CPUS:-0}
+      - --dashboard-host=0.0.0.0
+      - --dashboard-port=8265
+      - --dashboard-agent-listen-port=52365
+      - --metrics-export-port=8080
+      - --disable-usage-stats
+      - --
+      - a2pr
+      - evaluator
+      - --learner=learner:50051
+      - --ray-address=ray-head:6379
+      - --actors=${A2PR_EVALUATOR_ACTORS:-2}
+      - --metrics-port=9102
+      - --metrics-host=0.0.0.0
+    ports:
+      - "${A2PR_BIND_ADDRESS:-127.0.0.1}:${RAY_DASHBOARD_PORT:-8265}:8265"
+    expose:
+      - "6379"
+      - "8080"
+      - "9102"
+      - "52365"
+    volumes:
+      - datasets:/data/datasets:ro
+    # Ray's object store lives in /dev/shm.
+    shm_size: 2gb
+    depends_on:
+      learner:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "ray", "status", "--address=127.0.0.1:6379"]
+      interval: 15s
+      timeout: 10s
+      retries: 5
+      start_period: 30s
+
+  ray-worker:
+    <<: *a2pr-image
+    command:
+      - ray
+      - start
+      - --address=ray-head:6379
+      - --num-cpus=${RAY_WORKER_CPUS:-2}
+      - --dashboard-agent-listen-port=52365
+      - --metrics-export-port=8080
+      - --disable-usage-stats
+      - --block
+    expose:
+      - "8080"
+      - "52365"
+    volumes:
+      - datasets:/data/datasets:ro
+    shm_size: 2gb
+    depends_on:
+      ray-head:
+        condition: service_healthy
+
+  prometheus:
+    image: prom/prometheus:v2.53.0
+    command:
+      - --config.file=/etc/prometheus/prometheus.yml
+      - --storage.tsdb.path=/prometheus
+      - --storage.tsdb.retention.time=30d
+      - --web.listen-address=0.0.0.0:9090
+    ports:
+      - "${A2PR_BIND_ADDRESS:-127.0.0.1}:${PROMETHEUS_PORT:-9090}:9090"
+    volumes:
+      - ./deploy/prometheus:/etc/prometheus:ro
+      - prometheus-data:/prometheus
+    restart: unless-stopped
+    depends_on:
+      learner:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "wget", "-q", "--spider", "http://127.0.0.1:9090/-/healthy"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+
+  grafana:
+    image: grafana/grafana-oss:11.1.0
+    environment:
+      # Anonymous visitors may view (the port is published on loopback only by default); sign
+      # in as admin to edit: the first login asks for a new password (Grafana's own default).
+      GF_AUTH_ANONYMOUS_ENABLED: "true"
+      GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer
+      GF_USERS_ALLOW_SIGN_UP: "false"
+      GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH: /etc/grafana/dashboards/a2pr.json
+      GF_ANALYTICS_REPORTING_ENABLED: "false"
+    ports:
+      - "${A2PR_BIND_ADDRESS:-127.0.0.1}:${GRAFANA_PORT:-3000}:3000"
+    volumes:
+      - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./deploy/grafana/dashboards:/etc/grafana/dashboards:ro
+      - grafana-data:/var/lib/grafana
+    restart: unless-stopped
+    depends_on:
+      prometheus:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "wget", "-q", "--spider", "http://127.0.0.1:3000/api/health"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+
+volumes:
+  # The learner's root: registry.sqlite and runs/<run_id>/ (checkpoints/ and the MCAP files).
+  runs:
+  # Datasets the learner trains on (D4RL HDF5 or Minari), made by `a2pr data` or the factory.
+  datasets:
+  prometheus-data:
+  grafana-data:
