@@ -42,6 +42,10 @@ def _start_evaluator(args: argparse.Namespace, address: str, stop: threading.Eve
         print(f"evaluator not available ({exc}); the run evaluates inside the learner", flush=True)
         return None
 
+    def ready(driver: Any) -> None:
+        url = getattr(driver, "metrics_url", None)
+        print(f"evaluator {args.evaluators} Ray actor(s)" + (f"; metrics {url}" if url else ""), flush=True)
+
     def target() -> None:
         try:
             run_evaluator(
@@ -50,6 +54,7 @@ def _start_evaluator(args: argparse.Namespace, address: str, stop: threading.Eve
                 num_actors=args.evaluators,
                 metrics_port=None if args.evaluator_metrics_port < 0 else args.evaluator_metrics_port,
                 stop_event=stop,
+                on_ready=ready,
             )
         except Exception:
             log.exception("the evaluator stopped with an error")
@@ -75,9 +80,6 @@ def cmd_up(args: argparse.Namespace) -> int:
     evaluator = None
     if not args.no_evaluator:
         evaluator = _start_evaluator(args, server.address, stop)
-        if evaluator is not None and args.evaluator_metrics_port >= 0:
-            print(f"evaluator {args.evaluators} Ray actor(s); metrics http://127.0.0.1:{args.evaluator_metrics_port}/metrics",
-                  flush=True)
     code = 0
     try:
         if not args.no_submit:
