@@ -35,7 +35,9 @@ UP_DEFAULTS: dict[str, Any] = {
 }
 
 
-def _start_evaluator(args: argparse.Namespace, address: str, stop: threading.Event) -> threading.Thread | None:
+def _start_evaluator(
+    args: argparse.Namespace, address: str, stop: threading.Event, urls: list[str]
+) -> threading.Thread | None:
     try:
         from services.evaluator.driver import run_evaluator
     except ImportError as exc:
@@ -44,6 +46,8 @@ def _start_evaluator(args: argparse.Namespace, address: str, stop: threading.Eve
 
     def ready(driver: Any) -> None:
         url = getattr(driver, "metrics_url", None)
+        if url:
+            urls.append(url)
         print(f"evaluator {args.evaluators} Ray actor(s)" + (f"; metrics {url}" if url else ""), flush=True)
 
     def target() -> None:
@@ -78,8 +82,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     if server.metrics_url:
         print(f"metrics   {server.metrics_url}", flush=True)
     evaluator = None
+    evaluator_urls: list[str] = []
     if not args.no_evaluator:
-        evaluator = _start_evaluator(args, server.address, stop)
+        evaluator = _start_evaluator(args, server.address, stop, evaluator_urls)
     code = 0
     try:
         if not args.no_submit:
@@ -111,7 +116,9 @@ def cmd_up(args: argparse.Namespace) -> int:
                 print(f"MCAP      {server.handler.root_dir / f}   (Foxglove, or: a2pr runs export {final.run_id} "
                       f"--csv --root {server.handler.root_dir})")
             if server.metrics_url:
-                print(f"metrics   {server.metrics_url}")
+                print(f"metrics   {server.metrics_url}  (learner)")
+            for url in evaluator_urls:
+                print(f"metrics   {url}  (evaluator)")
             code = 0 if final.state.value == "completed" else 1
         if not args.exit_when_done and not stop.is_set():
             print("up; Ctrl-C to stop", flush=True)
