@@ -214,9 +214,35 @@ class IQLConfig(_Validated):
     normalize_states: bool = _f(True, "Normalize observations with the dataset mean and std (+1e-3).")
 
 
-AlgoConfig = Union[A2PRConfig, TD3BCConfig, IQLConfig]
+@dataclass(frozen=True)
+class A2PRSACConfig(A2PRConfig):
+    """A2PR on the SAC framework (the paper's TD3-vs-SAC comparison): the same V, EPBL and AAPC,
+    with a tanh-Gaussian actor and entropy-regularized twin critics (Haarnoja et al., 2018).
 
-ALGO_CONFIGS: dict[str, type] = {"a2pr": A2PRConfig, "td3bc": TD3BCConfig, "iql": IQLConfig}
+    Critic target ``y = r + gamma (1-d) (min_i Q'_i(s', a') - temp * log pi(a'|s'))``, ``a' ~ pi``;
+    actor ``L = -lambda mean(Q1(s, a_pi)) + temp * mean(log pi(a_pi|s)) + mean(weight (a_pi - a_tilde)^2)``
+    with ``a_pi ~ pi(s)`` reparameterized and ``a_tilde``/``weight`` from AAPC on ``a_pi``;
+    the temperature is tuned toward ``target_entropy`` (default ``-act_dim``). Evaluation uses the
+    mean action ``max_action * tanh(mu(s))``. ``policy_noise``/``noise_clip`` are unused here;
+    ``policy_freq`` defaults to 1 (SAC updates the actor every step).
+    """
+
+    name: ClassVar[str] = "a2pr_sac"
+
+    policy_freq: int = _f(1, "Actor update every this many critic updates (SAC: 1).", positive=True)
+    temperature_lr: float = _f(3e-4, "Learning rate of the entropy temperature (Adam).", positive=True)
+    init_temperature: float = _f(0.1, "Initial entropy temperature.", positive=True)
+    target_entropy: float = _f(0.0, "Target entropy; 0 means -act_dim (SAC's default).", max=1e6)
+
+
+AlgoConfig = Union[A2PRConfig, TD3BCConfig, IQLConfig, A2PRSACConfig]
+
+ALGO_CONFIGS: dict[str, type] = {
+    "a2pr": A2PRConfig,
+    "td3bc": TD3BCConfig,
+    "iql": IQLConfig,
+    "a2pr_sac": A2PRSACConfig,
+}
 ALGORITHMS: tuple[str, ...] = tuple(ALGO_CONFIGS)
 
 
@@ -238,7 +264,7 @@ def resolve_algo_config(
             task = parse_task(task).name
         except ValueError as exc:
             raise ConfigError("task", str(exc).removeprefix("task: ")) from None
-        if algo == "a2pr":
+        if algo in ("a2pr", "a2pr_sac"):
             values.update(a2pr_preset(task))
     values.update(dict(overrides or {}))
     try:

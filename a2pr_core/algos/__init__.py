@@ -7,10 +7,11 @@ import torch
 from a2pr_core.algos.a2pr import A2PR
 from a2pr_core.algos.base import Algorithm, soft_update
 from a2pr_core.algos.iql import IQL
+from a2pr_core.algos.sac import A2PRSAC
 from a2pr_core.algos.td3 import TD3BC
 from a2pr_core.config import AlgoConfig
 
-ALGORITHM_CLASSES: dict[str, type[Algorithm]] = {"a2pr": A2PR, "td3bc": TD3BC, "iql": IQL}
+ALGORITHM_CLASSES: dict[str, type[Algorithm]] = {"a2pr": A2PR, "td3bc": TD3BC, "iql": IQL, "a2pr_sac": A2PRSAC}
 
 
 def build_algorithm(
@@ -19,4 +20,4 @@ def build_algorithm(
     return ALGORITHM_CLASSES[algo](config, obs_dim, act_dim, max_action, torch.device(device), seed)
 
 
-__all__ = ["A2PR", "IQL", "TD3BC", "ALGORITHM_CLASSES", "Algorithm", "build_algorithm", "soft_update"]
+__all__ = ["A2PR", "A2PRSAC", "IQL", "TD3BC", "ALGORITHM_CLASSES", "Algorithm", "build_algorithm", "soft_update"]
