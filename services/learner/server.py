@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent import futures
 from dataclasses import dataclass
 from pathlib import Path
@@ -79,9 +79,15 @@ def serve(
     mcap: bool = True,
     make_missing_datasets: bool = True,
     trainer_factory: Callable[..., Any] | None = None,
+    interceptors: Sequence[grpc.ServerInterceptor] = (),
+    server_credentials: grpc.ServerCredentials | None = None,
 ) -> LearnerServer:
     """Start the learner on ``host:port`` with runs under ``root_dir``; ``metrics_port=None``
-    disables the Prometheus endpoint (0 picks a free port). Resumes INTERRUPTED runs."""
+    disables the Prometheus endpoint (0 picks a free port). Resumes INTERRUPTED runs.
+
+    ``interceptors`` (e.g. a bearer-token check) run before every RPC; with
+    ``server_credentials`` (``grpc.ssl_server_credentials(...)``) the port speaks TLS only.
+    """
     import torch
 
     torch.set_num_threads(1)  # process-wide: every training thread uses one intra-op thread
@@ -102,6 +108,7 @@ def serve(
             ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
         ],
         maximum_concurrent_rpcs=max_workers * 4,
+        interceptors=list(interceptors),
     )
     learner_pb2_grpc.add_LearnerServicer_to_server(LearnerServicer(handler), server)
     health_servicer = health.HealthServicer(experimental_non_blocking=True)
@@ -109,7 +116,10 @@ def serve(
     reflection.enable_server_reflection(
         (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME), server
     )
-    bound = server.add_insecure_port(f"{host}:{port}")
+    if server_credentials is not None:
+        bound = server.add_secure_port(f"{host}:{port}", server_credentials)
+    else:
+        bound = server.add_insecure_port(f"{host}:{port}")
     if bound == 0:
         handler.close()
         raise OSError(f"cannot listen on {host}:{port}")
