@@ -23,8 +23,7 @@ log = logging.getLogger(__name__)
 
 UP_DEFAULTS: dict[str, Any] = {
     "algo": "a2pr",
-    "task": "maze",
-    "dataset": "maze",
+    "task": "maze",  # the dataset defaults to the task's name: the factory makes "maze" if missing
     "steps": 20_000,
     "checkpoint_every": 2_000,
     "eval_every": 2_000,
