@@ -1,0 +1,531 @@
+"""The evaluator process: follow the learner's runs, evaluate their checkpoints on the Ray
+pool, report the results back.
+
+One follower thread per run reads its checkpoint stream (``StreamCheckpoints`` with
+``latest_only``) into a one-slot mailbox; the main loop takes the waiting checkpoint that
+arrived first, evaluates it on the pool and reports it (``ReportEvaluation``).
+
+- Skip policy: a mailbox holds one checkpoint. A newer one replaces a waiting one, which is
+  recorded as skipped (as are the steps the learner itself passed over); the run's final
+  checkpoint is the last of its stream, so it is never replaced and always evaluated.
+  Checkpoints off the evaluation schedule (``step % eval_every != 0`` and not final) are
+  ignored, not skipped.
+- Idempotency: when it starts following a run, the evaluator reads what the learner has
+  recorded (``WatchRun`` with history) and evaluates only the kinds that are missing; the
+  learner itself records a result once per (run, step, kind, sigma).
+- Reconnects: a failed stream or call is retried with exponential backoff (0.5 s to 10 s);
+  streams resume after the last step seen; unreported results wait and are sent again.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from a2pr_core.checkpoint import CheckpointError, read_checkpoint_meta
+from services.evaluator.actors import NOISY
+from services.evaluator.metrics import EvaluatorMetrics, sigma_label
+from services.evaluator.pool import EvalPlan, EvaluatorPool, init_ray
+from services.records import CheckpointBlob, EvalKind, EvalResult, RunInfo, RunState, eval_result_from_report, sigma_key
+
+log = logging.getLogger(__name__)
+
+ACTIVE_STATES = (RunState.PENDING, RunState.RUNNING)
+BACKOFF_MIN_S = 0.5
+BACKOFF_MAX_S = 10.0
+
+
+class LearnerAPI(Protocol):
+    """What the driver needs of ``services.learner.client.LearnerClient``."""
+
+    def list(self, states: Sequence[RunState] = ..., page_size: int = ...) -> list[RunInfo]: ...
+
+    def watch(self, run_id: str, include_history: bool = ..., timeout: float | None = ...) -> Iterator[Any]: ...
+
+    def stream_checkpoints(
+        self, run_id: str, from_step: int = ..., existing_only: bool = ..., latest_only: bool = ...,
+        timeout: float | None = ...,
+    ) -> Iterator[CheckpointBlob]: ...
+
+    def report(
+        self, run_id: str, results: Sequence[EvalResult] = ..., skipped_steps: Sequence[int] = ..., evaluator: str = ...
+    ) -> tuple[int, int]: ...
+
+    def close(self) -> None: ...
+
+
+def _grpc_code(exc: BaseException) -> str:
+    code = getattr(exc, "code", None)
+    try:
+        return str(code().name) if callable(code) else ""
+    except Exception:
+        return ""
+
+
+def plan_from_meta(meta: dict[str, Any], max_steps: int | None = None) -> EvalPlan:
+    """The evaluation plan of a checkpoint from its resolved train config (ALGORITHM.md §5)."""
+    cfg = meta.get("train_config", {})
+    return EvalPlan(
+        episodes=int(cfg.get("eval_episodes", 10)),
+        mc_states=int(cfg.get("mc_states", 10)),
+        noise_sigmas=tuple(float(s) for s in cfg.get("noise_sigmas", ()) if float(s) > 0),
+        seed=int(cfg.get("seed", 0)),
+        max_steps=max_steps,
+    )
+
+
+def is_scheduled(step: int, final: bool, eval_every: int) -> bool:
+    """Whether the protocol evaluates the checkpoint at ``step`` (every eval_every, and the last)."""
+    return final or (eval_every > 0 and step % eval_every == 0)
+
+
+@dataclass
+class Waiting:
+    """A checkpoint waiting in a run's mailbox."""
+
+    blob: CheckpointBlob
+    meta: dict[str, Any]
+    received_at: float
+
+
+@dataclass
+class RunFollow:
+    """What the driver knows of one followed run."""
+
+    run_id: str
+    algorithm: str = ""
+    task: str = ""
+    # (step, kind, sigma_key) the learner has recorded.
+    recorded: set[tuple[int, str, float]] = field(default_factory=set)
+    waiting: Waiting | None = None
+    next_step: int = 0
+    skipped: list[int] = field(default_factory=list)  # not yet reported
+    skipped_all: list[int] = field(default_factory=list)
+    evaluated: list[int] = field(default_factory=list)
+    unreported: list[tuple[EvalResult, float]] = field(default_factory=list)  # (result, written_at)
+    thread: threading.Thread | None = None
+    stream_done: bool = False
+    dataset_states: Any = None  # (qpos, qvel) once loaded; False if unavailable
+
+    @property
+    def labels(self) -> tuple[str, str, str]:
+        return (self.run_id, self.algorithm, self.task)
+
+
+class EvaluatorDriver:
+    """Follows runs on one learner and evaluates their checkpoints on one pool."""
+
+    def __init__(
+        self,
+        client: LearnerAPI,
+        pool: EvaluatorPool,
+        metrics: EvaluatorMetrics | None = None,
+        runs: Sequence[str] | None = None,
+        discover_s: float = 2.0,
+        history_s: float = 1.5,
+        max_steps: int | None = None,
+        data_dir: str | os.PathLike[str] | None = None,
+        name: str | None = None,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        self.client = client
+        self.pool = pool
+        self.metrics = metrics or EvaluatorMetrics()
+        self.only_runs = list(runs) if runs else None
+        self.discover_s = discover_s
+        self.history_s = history_s
+        self.max_steps = max_steps
+        self.data_dir = data_dir
+        self.name = name or f"ray-evaluator@{socket.gethostname()}:{os.getpid()}"
+        self.stop_event = threading.Event()
+        self._cond = threading.Condition()
+        self.follows: dict[str, RunFollow] = {}
+        self._done_runs: set[str] = set()
+        self._sleep = sleep
+        self._last_discover = 0.0
+        self._discover_backoff = BACKOFF_MIN_S
+        self._report_retry_at = 0.0
+        self._report_backoff = BACKOFF_MIN_S
+        self._busy = False
+        self.metrics_url: str | None = None
+        self.metrics.pool_size.set(pool.size)
+
+    # --------------------------------------------------------------------------- discovery
+
+    def discover(self) -> None:
+        """Start following every active run (or the runs asked for) not followed yet, and ended
+        runs whose last checkpoint still lacks results."""
+        runs = self.client.list()
+        for run in runs:
+            if self.only_runs is not None and run.run_id not in self.only_runs:
+                continue
+            follow = self.follows.get(run.run_id)
+            if follow is not None and follow.thread is not None and follow.thread.is_alive():
+                continue
+            if follow is not None and follow.stream_done and run.state not in ACTIVE_STATES:
+                continue  # followed to its end
+            if follow is None and run.state not in ACTIVE_STATES and not self._needs_final(run):
+                continue
+            self._follow(run, follow)
+        self.metrics.followed_runs.set(sum(1 for f in self.follows.values() if f.thread and f.thread.is_alive()))
+
+    @staticmethod
+    def _needs_final(run: RunInfo) -> bool:
+        if run.last_checkpoint_step < 0:
+            return False
+        latest = {(r.kind.value, sigma_key(r.kind, r.noise_sigma)): r.step for r in run.latest_evaluations}
+        want = [("returns", 0.0)] if run.train_config.get("eval_episodes", 10) else []
+        want += [("noisy", sigma_key(EvalKind.NOISY, s)) for s in run.train_config.get("noise_sigmas", ()) if want and s > 0]
+        if run.train_config.get("mc_states", 10) or run.train_config.get("mc_dataset_states", 0):
+            want.append(("value", 0.0))
+        return any(latest.get(k, -1) < run.last_checkpoint_step for k in want)
+
+    def _follow(self, run: RunInfo, follow: RunFollow | None) -> None:
+        if follow is None:
+            follow = RunFollow(run.run_id, run.spec.algorithm, run.spec.task)
+            follow.recorded = self._recorded(run.run_id)
+            done_steps = [s for s, _, _ in follow.recorded]
+            follow.next_step = max(done_steps) + 1 if done_steps else 0
+            self.follows[run.run_id] = follow
+        follow.stream_done = False
+        log.info("following run %s (%s on %s) from step %d", run.run_id, follow.algorithm, follow.task, follow.next_step)
+        follow.thread = threading.Thread(target=self._follow_stream, args=(follow,), name=f"follow-{run.run_id}", daemon=True)
+        follow.thread.start()
+
+    def _recorded(self, run_id: str) -> set[tuple[int, str, float]]:
+        """What the learner has recorded for the run: its history, read for ``history_s``."""
+        out: set[tuple[int, str, float]] = set()
+        try:
+            for event in self.client.watch(run_id, include_history=True, timeout=self.history_s):
+                r = getattr(event, "evaluation", None)
+                if r is not None:
+                    out.add(r.key)
+        except Exception as exc:  # DEADLINE_EXCEEDED ends the read; anything else: start empty
+            if _grpc_code(exc) != "DEADLINE_EXCEEDED":
+                log.warning("run %s: could not read recorded evaluations (%s); the learner drops duplicates",
+                            run_id, _grpc_code(exc) or exc)
+        return out
+
+    # ---------------------------------------------------------------------------- streams
+
+    def _follow_stream(self, follow: RunFollow) -> None:
+        backoff = BACKOFF_MIN_S
+        while not self.stop_event.is_set():
+            try:
+                for blob in self.client.stream_checkpoints(follow.run_id, from_step=follow.next_step, latest_only=True):
+                    backoff = BACKOFF_MIN_S
+                    self.offer(follow, blob)
+                    follow.next_step = blob.step + 1
+                    if self.stop_event.is_set():
+                        return
+                follow.stream_done = True
+                log.info("run %s: checkpoint stream ended after step %d", follow.run_id, follow.next_step - 1)
+                return
+            except Exception as exc:
+                if self.stop_event.is_set():
+                    return
+                code = _grpc_code(exc)
+                if code in ("NOT_FOUND", "INVALID_ARGUMENT", "PERMISSION_DENIED"):
+                    log.error("run %s: checkpoint stream refused (%s: %s); not following it",
+                              follow.run_id, code, getattr(exc, "details", lambda: exc)())
+                    follow.stream_done = True
+                    return
+                self.metrics.reconnects.inc()
+                log.warning("run %s: checkpoint stream broke (%s); reconnecting in %.1f s from step %d",
+                            follow.run_id, code or type(exc).__name__, backoff, follow.next_step)
+                self.stop_event.wait(backoff)
+                backoff = min(backoff * 2, BACKOFF_MAX_S)
+
+    def offer(self, follow: RunFollow, blob: CheckpointBlob) -> None:
+        """A checkpoint arrived: put it in the run's mailbox (skip policy, see the module)."""
+        try:
+            meta = read_checkpoint_meta(blob.data)
+        except CheckpointError as exc:
+            log.error("run %s step %d: unreadable checkpoint (%s)", follow.run_id, blob.step, exc)
+            self.metrics.errors.labels(*follow.labels).inc()
+            return
+        follow.algorithm = follow.algorithm or str(meta.get("algo", ""))
+        follow.task = follow.task or str(meta.get("task", ""))
+        eval_every = int(meta.get("train_config", {}).get("eval_every", 5000))
+        skipped = [s for s in blob.skipped_steps if is_scheduled(s, False, eval_every) and not self._done(follow, s, meta)]
+        if not is_scheduled(blob.step, blob.final, eval_every) or self._done(follow, blob.step, meta):
+            self._note_skipped(follow, skipped)
+            return
+        with self._cond:
+            old = follow.waiting
+            if old is not None:
+                skipped.append(old.blob.step)
+            follow.waiting = Waiting(blob, meta, time.time())
+            self._note_skipped(follow, skipped)
+            self._cond.notify_all()
+
+    def _note_skipped(self, follow: RunFollow, steps: Sequence[int]) -> None:
+        if not steps:
+            return
+        with self._cond:
+            follow.skipped.extend(steps)
+            follow.skipped_all.extend(steps)
+        self.metrics.skipped.labels(*follow.labels).inc(len(steps))
+        log.info("run %s: skipping checkpoints %s to catch up", follow.run_id, list(steps))
+
+    def _missing(self, follow: RunFollow, step: int, meta: dict[str, Any]) -> list[tuple[str, float]]:
+        plan = plan_from_meta(meta)
+        kinds = plan.kinds()
+        if int(meta.get("train_config", {}).get("mc_dataset_states", 0)) and ("value", 0.0) not in kinds:
+            kinds.append(("value", 0.0))
+        return [(k, s) for k, s in kinds if (step, k, sigma_key(EvalKind(k), s)) not in follow.recorded]
+
+    def _done(self, follow: RunFollow, step: int, meta: dict[str, Any]) -> bool:
+        return not self._missing(follow, step, meta)
+
+    # ------------------------------------------------------------------------- evaluation
+
+    def _take(self, timeout: float) -> tuple[RunFollow, Waiting] | None:
+        with self._cond:
+            ready = [f for f in self.follows.values() if f.waiting is not None]
+            if not ready:
+                self._cond.wait(timeout)
+                ready = [f for f in self.follows.values() if f.waiting is not None]
+            if not ready:
+                return None
+            follow = min(ready, key=lambda f: f.waiting.received_at)  # type: ignore[union-attr]
+            waiting, follow.waiting = follow.waiting, None
+            assert waiting is not None
+            self._busy = True
+            return follow, waiting
+
+    def _dataset_states(self, follow: RunFollow, meta: dict[str, Any], step: int) -> dict[int, Any] | None:
+        cfg = meta.get("train_config", {})
+        n = int(cfg.get("mc_dataset_states", 0))
+        if not n:
+            return None
+        if follow.dataset_states is None:
+            follow.dataset_states = False
+            name = str(cfg.get("dataset") or "") or str(meta.get("task", ""))
+            try:
+                from a2pr_core.data import load_dataset
+
+                data_dir = Path(self.data_dir) if self.data_dir is not None else None
+                data = load_dataset(name, data_dir=data_dir, make_missing=False)
+                if data.qpos is not None and data.qvel is not None:
+                    follow.dataset_states = (data.qpos, data.qvel)
+                else:
+                    log.warning("run %s: dataset %s has no qpos/qvel; value estimates use initial states only",
+                                follow.run_id, name)
+            except Exception as exc:
+                log.warning("run %s: dataset %s not available here (%s); value estimates use initial states only",
+                            follow.run_id, name, exc)
+        if not follow.dataset_states:
+            return None
+        qpos, qvel = follow.dataset_states
+        rng = np.random.default_rng([int(cfg.get("seed", 0)), step])  # the rows the learner would draw
+        rows = rng.choice(len(qpos), size=min(n, len(qpos)), replace=False)
+        return {int(r): (qpos[int(r)], qvel[int(r)]) for r in rows}
+
+    def evaluate(self, follow: RunFollow, waiting: Waiting) -> None:
+        """Evaluate one checkpoint's missing kinds and report them."""
+        blob, meta = waiting.blob, waiting.meta
+        missing = self._missing(follow, blob.step, meta)
+        if not missing:
+            return
+        base = plan_from_meta(meta, self.max_steps)
+        kinds = {k for k, _ in missing}
+        plan = EvalPlan(
+            episodes=base.episodes if kinds & {"returns", "noisy"} else 0,
+            mc_states=base.mc_states if "value" in kinds else 0,
+            noise_sigmas=tuple(s for k, s in missing if k == NOISY),
+            dataset_states=self._dataset_states(follow, meta, blob.step) if "value" in kinds else None,
+            seed=base.seed,
+            max_steps=self.max_steps,
+        )
+        labels = follow.labels
+        try:
+            out = self.pool.evaluate(follow.run_id, blob.data, plan, step=blob.step)
+        except Exception as exc:  # e.g. Ray itself failing; keep the driver alive
+            log.exception("run %s step %d: evaluation failed: %s", follow.run_id, blob.step, exc)
+            self.metrics.errors.labels(*labels).inc()
+            return
+        self.metrics.errors.labels(*labels).inc(out.errors)
+        self.metrics.retries.labels(*labels).inc(out.retries)
+        self.metrics.actor_restarts.inc(out.actors_replaced)
+        self.metrics.pool_size.set(self.pool.size)
+        for (kind, sigma), why in out.failed.items():
+            self.metrics.failed.labels(*labels, kind, sigma_label(kind, sigma)).inc()
+        self.metrics.env_steps.labels(*labels).inc(out.env_steps)
+        self.metrics.evaluation_seconds.labels(*labels).observe(out.seconds)
+        if out.seconds > 0:
+            self.metrics.episodes_per_second.labels(*labels).set(out.episodes / out.seconds)
+            self.metrics.env_steps_per_second.labels(*labels).set(out.env_steps / out.seconds)
+        written_at = blob.info.written_at if blob.info is not None and blob.info.written_at else waiting.received_at
+        results = []
+        for report in out.reports:
+            if report.kind == "noisy" and (report.kind, report.noise_sigma) not in missing:
+                continue
+            count = report.metrics.get("states" if report.kind == "value" else "episodes", 0.0)
+            self.metrics.episodes.labels(*labels, report.kind, sigma_label(report.kind, report.noise_sigma)).inc(count)
+            seconds = out.kind_seconds.get((report.kind, report.noise_sigma), out.seconds)
+            results.append((eval_result_from_report(report, self.name, seconds), written_at))
+        follow.evaluated.append(blob.step)
+        log.info("run %s step %d: %s in %.2f s (%d episodes/rollouts, %d env steps)", follow.run_id, blob.step,
+                 ", ".join(_summary(r) for r in out.reports) or "nothing", out.seconds, out.episodes, out.env_steps)
+        with self._cond:
+            follow.unreported.extend(results)
+        self.flush(force=True)
+
+    def flush(self, force: bool = False) -> None:
+        """Report results and skipped steps that are waiting; on failure retry later with backoff."""
+        now = time.monotonic()
+        if not force and now < self._report_retry_at:
+            return
+        for follow in list(self.follows.values()):
+            with self._cond:
+                results = list(follow.unreported)
+                skipped = list(follow.skipped)
+            if not results and not skipped:
+                continue
+            try:
+                recorded, duplicates = self.client.report(
+                    follow.run_id, [r for r, _ in results], skipped_steps=skipped, evaluator=self.name
+                )
+            except Exception as exc:
+                self._report_retry_at = now + self._report_backoff
+                log.warning("run %s: reporting %d results failed (%s); retrying in %.1f s", follow.run_id,
+                            len(results), _grpc_code(exc) or exc, self._report_backoff)
+                self._report_backoff = min(self._report_backoff * 2, BACKOFF_MAX_S)
+                self.metrics.reconnects.inc()
+                return
+            self._report_backoff = BACKOFF_MIN_S
+            reported_at = time.time()
+            with self._cond:
+                follow.unreported = follow.unreported[len(results):]
+                follow.skipped = follow.skipped[len(skipped):]
+                for result, written_at in results:
+                    follow.recorded.add(result.key)
+                    labels = (*follow.labels, result.kind.value, sigma_label(result.kind.value, result.noise_sigma))
+                    self.metrics.results.labels(*labels).inc()
+                    self.metrics.latency.labels(*labels).observe(max(0.0, reported_at - written_at))
+            if duplicates:
+                log.info("run %s: %d of %d results were already recorded", follow.run_id, duplicates, len(results))
+
+    # ------------------------------------------------------------------------------ loop
+
+    def step(self, timeout: float = 0.5) -> bool:
+        """One turn of the main loop; True if a checkpoint was evaluated."""
+        now = time.monotonic()
+        if now - self._last_discover >= self._discover_backoff_s():
+            self._last_discover = now
+            try:
+                self.discover()
+                self._discover_backoff = BACKOFF_MIN_S
+            except Exception as exc:
+                self.metrics.reconnects.inc()
+                log.warning("listing runs failed (%s); retrying in %.1f s", _grpc_code(exc) or exc, self._discover_backoff)
+                self._discover_backoff = min(self._discover_backoff * 2, BACKOFF_MAX_S)
+        self.flush()
+        taken = self._take(timeout)
+        if taken is None:
+            return False
+        try:
+            self.evaluate(*taken)
+        finally:
+            with self._cond:
+                self._busy = False
+        return True
+
+    def _discover_backoff_s(self) -> float:
+        return max(self.discover_s, self._discover_backoff)
+
+    def idle(self) -> bool:
+        """No checkpoint waiting, nothing unreported, every followed stream ended."""
+        with self._cond:
+            return not self._busy and all(
+                f.waiting is None and not f.unreported and not f.skipped and f.stream_done for f in self.follows.values()
+            )
+
+    def run(self, stop_event: threading.Event | None = None) -> None:
+        """Loop until ``stop_event`` (or ``self.stop_event``) is set."""
+        stop = stop_event or self.stop_event
+        try:
+            while not stop.is_set():
+                self.step()
+        finally:
+            self.stop_event.set()
+            with self._cond:
+                self._cond.notify_all()
+            try:
+                self.flush(force=True)
+            except Exception:
+                pass
+
+    def close(self) -> None:
+        self.stop_event.set()
+        for follow in self.follows.values():
+            if follow.thread is not None:
+                follow.thread.join(timeout=5)
+
+
+def _summary(r: Any) -> str:
+    m = r.metrics
+    if r.kind == "value":
+        return f"value error {m['value_error_mean']:+.2f}"
+    if r.kind == "noisy":
+        return f"noisy({r.noise_sigma:g}) score {m['normalized_score']:.1f}"
+    return f"score {m['normalized_score']:.1f}"
+
+
+def run_evaluator(
+    learner_address: str,
+    ray_address: str | None = None,
+    num_actors: int = 2,
+    metrics_port: int | None = None,
+    stop_event: threading.Event | None = None,
+    runs: list[str] | None = None,
+    metrics_host: str = "127.0.0.1",
+    max_steps: int | None = None,
+    data_dir: str | os.PathLike[str] | None = None,
+    ray_temp_dir: str | None = None,
+    on_ready: Callable[[EvaluatorDriver], None] | None = None,
+) -> None:
+    """Run the evaluator until ``stop_event`` is set (or forever): follow the runs on the learner
+    at ``learner_address`` (all active runs, or ``runs``), evaluate their checkpoints on
+    ``num_actors`` Ray actors (local Ray with that many CPUs unless ``ray_address``), and serve
+    ``/metrics`` on ``metrics_port`` (None: no endpoint; 0: a free port). ``on_ready`` gets the
+    driver once the pool is up (tests read ``driver.metrics_url`` there)."""
+    import ray
+
+    from services.learner.client import LearnerClient
+    from services.telemetry.prometheus_sink import MetricsServer
+
+    started_ray = not ray.is_initialized()
+    init_ray(ray_address, num_cpus=None if ray_address else num_actors, temp_dir=ray_temp_dir)
+    pool = EvaluatorPool(num_actors)
+    metrics = EvaluatorMetrics()
+    server = MetricsServer(metrics.registry, host=metrics_host, port=metrics_port) if metrics_port is not None else None
+    client = LearnerClient(learner_address)
+    driver = EvaluatorDriver(client, pool, metrics, runs=runs, max_steps=max_steps, data_dir=data_dir)
+    driver.metrics_url = server.url if server is not None else None
+    try:
+        pool.wait_ready()
+        log.info("evaluator %s: %d actors, learner %s%s", driver.name, pool.size, learner_address,
+                 f", metrics {server.url}" if server else "")
+        if on_ready is not None:
+            on_ready(driver)
+        driver.run(stop_event)
+    finally:
+        driver.stop_event.set()
+        client.close()
+        driver.close()
+        pool.close()
+        if server is not None:
+            server.close()
+        if started_ray:
+            ray.shutdown()
