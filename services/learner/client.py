@@ -7,6 +7,7 @@ checks their size and SHA-256.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from typing import Any
@@ -35,16 +36,21 @@ class CheckpointStreamError(RuntimeError):
 class LearnerClient:
     """Talks to one learner at ``address`` ("host:port")."""
 
-    def __init__(self, address: str, timeout: float = 30.0, channel: grpc.Channel | None = None) -> None:
+    def __init__(
+        self,
+        address: str,
+        timeout: float = 30.0,
+        channel: grpc.Channel | None = None,
+        tls_ca: str | None = None,
+        token_file: str | None = None,
+    ) -> None:
+        """``tls_ca`` (else ``$A2PR_TLS_CA``): verify a TLS learner against this CA; the bearer
+        token comes from ``token_file`` or the environment (``services.security``)."""
+        from services.security.tls import client_channel_from_env
+
         self.address = address
         self.timeout = timeout
-        self._channel = channel or grpc.insecure_channel(
-            address,
-            options=[
-                ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
-                ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
-            ],
-        )
+        self._channel = channel or client_channel_from_env(address, tls_ca=tls_ca, token_file=token_file)
         self._stub = learner_pb2_grpc.LearnerStub(self._channel)
 
     def close(self) -> None:
@@ -134,8 +140,14 @@ class LearnerClient:
         evaluator: str = "",
     ) -> tuple[int, int]:
         """Report results (``EvalResult`` or the core's ``EvalReport``) and skipped checkpoint
-        steps; returns (newly recorded, duplicates)."""
-        converted = [r if isinstance(r, EvalResult) else eval_result_from_report(r, evaluator) for r in results]
+        steps; returns (newly recorded, duplicates). ``evaluator`` names the reporter on results
+        that do not name one."""
+        converted = [
+            (dataclasses.replace(r, evaluator=evaluator) if evaluator and not r.evaluator else r)
+            if isinstance(r, EvalResult)
+            else eval_result_from_report(r, evaluator)
+            for r in results
+        ]
         request = learner_pb2.ReportEvaluationRequest(
             run_id=run_id,
             results=[serde.eval_result_to_proto(r) for r in converted],
