@@ -303,7 +303,8 @@ class LearnerHandler:
                 self.registry.set_state(run.run_id, RunState.FAILED, f"cannot resume: {exc}")
                 continue
             with self._lock:
-                self._launch(run, cfg, cfg.dataset, run.spec.evaluate_in_learner, resume_step=run.step)
+                resume_step = max(run.last_checkpoint_step, 0)  # where the trainer picks up
+                self._launch(run, cfg, cfg.dataset, run.spec.evaluate_in_learner, resume_step=resume_step)
             resumed.append(run.run_id)
             log.info("resuming run %s from step %d", run.run_id, run.last_checkpoint_step)
         return resumed
@@ -332,7 +333,6 @@ class LearnerHandler:
         run_id = active.run_id
         state, error = RunState.FAILED, ""
         try:
-
             dataset = load_dataset(
                 dataset_source,
                 data_dir=self.data_dir,
