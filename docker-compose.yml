@@ -66,6 +66,7 @@ services:
       - --actors=${A2PR_EVALUATOR_ACTORS:-2}
       - --metrics-port=9102
       - --metrics-host=0.0.0.0
+      - --data-dir=/data/datasets
     ports:
       - "${A2PR_BIND_ADDRESS:-127.0.0.1}:${RAY_DASHBOARD_PORT:-8265}:8265"
     expose:
@@ -74,6 +75,7 @@ services:
       - "9102"
       - "52365"
     volumes:
+      # The evaluator reads Monte-Carlo dataset states (qpos/qvel) from the learner's datasets.
       - datasets:/data/datasets:ro
     # Ray's object store lives in /dev/shm.
     shm_size: 2gb
@@ -101,8 +103,6 @@ services:
     expose:
       - "8080"
       - "52365"
-    volumes:
-      - datasets:/data/datasets:ro
     shm_size: 2gb
     depends_on:
       ray-head:

@@ -293,8 +293,9 @@ def test_every_named_volume_is_declared_mounted_and_used(compose: dict[str, Any]
     prom_cmd = command_of(services["prometheus"])
     assert used["runs"] == {f"learner:{learner.root}"}
     assert f"--storage.tsdb.path={next(iter(used['prometheus-data'])).split(':')[1]}" in prom_cmd
-    datasets = {m.split(":")[0] for m in used["datasets"]}
-    assert f"learner:{learner.data_dir}" in used["datasets"]
-    # Evaluators read Monte-Carlo dataset states from the same files, read-only.
-    for name in datasets - {"learner"}:
-        assert ("datasets", str(learner.data_dir), True) in volume_mounts(services[name])
+    # The evaluator driver (on the Ray head) reads Monte-Carlo dataset states from the same
+    # files, read-only; workers get the states inside work items and mount nothing.
+    evaluator = parse_a2pr(ray_head_parts(services["ray-head"])[1])
+    assert used["datasets"] == {f"learner:{learner.data_dir}", f"ray-head:{evaluator.data_dir}"}
+    assert ("datasets", str(evaluator.data_dir), True) in volume_mounts(services["ray-head"])
+    assert used["grafana-data"] == {"grafana:/var/lib/grafana"}
