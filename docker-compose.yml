@@ -27,6 +27,7 @@ services:
       - learner
       - serve
       - --host=0.0.0.0
+      - --insecure  # the container network only: the published port binds ${A2PR_BIND_ADDRESS:-127.0.0.1}; see docs/reliability.md for TLS + tokens
       - --port=50051
       - --metrics-port=9101
       - --root=/data/runs
@@ -52,6 +53,7 @@ services:
     command:
       - ray-head
       - --port=6379
+      - --ray-client-server-port=10001
       - --num-cpus=${RAY_HEAD_CPUS:-0}
       - --dashboard-host=0.0.0.0
       - --dashboard-port=8265
@@ -71,6 +73,7 @@ services:
       - "${A2PR_BIND_ADDRESS:-127.0.0.1}:${RAY_DASHBOARD_PORT:-8265}:8265"
     expose:
       - "6379"
+      - "10001"
       - "8080"
       - "9102"
       - "52365"

@@ -37,11 +37,16 @@ def add_server_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-runs", type=int, default=4, help="most runs training at once (default: 4)")
     p.add_argument("--no-resume", action="store_true", help="do not resume runs interrupted by a previous shutdown")
     p.add_argument("--no-mcap", action="store_true", help="do not write MCAP telemetry files")
+    from services.security.cli import add_server_security_arguments
+
+    add_server_security_arguments(p)
 
 
 def start_server(args: argparse.Namespace):  # -> services.learner.server.LearnerServer
     from services.learner.server import serve
+    from services.security.cli import server_security
 
+    interceptors, credentials = server_security(args)  # refuses an open non-loopback bind
     return serve(
         port=args.port,
         root_dir=args.root or default_root(),
@@ -51,6 +56,8 @@ def start_server(args: argparse.Namespace):  # -> services.learner.server.Learne
         max_active_runs=args.max_runs,
         resume=not args.no_resume,
         mcap=not args.no_mcap,
+        interceptors=interceptors,
+        server_credentials=credentials,
     )
 
 
@@ -78,7 +85,7 @@ def install_stop_signals(stop: threading.Event) -> Callable[[], None]:
 def cmd_serve(args: argparse.Namespace) -> int:
     try:
         server = start_server(args)
-    except OSError as exc:
+    except (OSError, ValueError) as exc:  # ValueError: a refused TLS/token/bind setting
         print(f"a2pr learner: {exc}", file=sys.stderr)
         return 1
     print(f"learner listening on {server.address}  (root {server.handler.root_dir})", flush=True)

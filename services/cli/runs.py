@@ -80,7 +80,7 @@ def spec_from_args(args: argparse.Namespace):  # -> services.records.TrainingSpe
 def _client(args: argparse.Namespace):
     from services.learner.client import LearnerClient
 
-    return LearnerClient(args.learner)
+    return LearnerClient(args.learner, tls_ca=getattr(args, "tls_ca", None), token_file=getattr(args, "token_file", None))
 
 
 def _rpc_error(exc: Exception) -> int:
@@ -252,6 +252,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     def learner_option(p: argparse.ArgumentParser) -> None:
         p.add_argument("--learner", default=default_address(),
                        help="learner address HOST:PORT (default: $A2PR_LEARNER or 127.0.0.1:50051)")
+        from services.security.cli import add_client_security_arguments
+
+        add_client_security_arguments(p)  # --tls-ca, --token-file
 
     submit = sub.add_parser("submit", help="start a training run on the learner (StartTraining)",
                             description="Start a run on a learner; prints its id (and its progress with --watch).")

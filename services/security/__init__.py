@@ -1,0 +1,1 @@
+"""Access control for the learner: bearer tokens (a gRPC server interceptor) and TLS."""
