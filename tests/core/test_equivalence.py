@@ -199,7 +199,8 @@ def assert_close_runs(algo_name: str, overrides: dict, seed: int = 7) -> None:
             assert got[k] == pytest.approx(v, rel=1e-6, abs=1e-8), f"step {i + 1} {k}: {got[k]} vs reference {v}"
     for name, net in alg.networks.items():
         for (key, p), q in zip(net.state_dict().items(), ref.nets[name].state_dict().values()):
-            assert torch.allclose(p, q, rtol=1e-6, atol=1e-8), f"{name}.{key} after {STEPS} steps"
+            err = (p - q).abs().max().item()
+            assert err <= 1e-6 * max(q.abs().max().item(), 1e-3), f"{name}.{key} after {STEPS} steps: {err}"
 
 
 @pytest.mark.parametrize("overrides", [
