@@ -1,0 +1,64 @@
+"""Evaluator fixtures: one local Ray cluster (2 CPUs, 127.0.0.1) and one actor pool per
+session, and a checkpoint of an untrained A2PR agent for Hopper-v5."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+HOPPER_REF = (-20.272305, 3234.3)
+
+
+def make_checkpoint(step: int = 5000, noise_sigmas: tuple[float, ...] = (0.5,), **train: object) -> bytes:
+    """A real checkpoint (untrained A2PR, official architecture, Hopper-v5): a random policy
+    falls within ~35 steps, so rollouts are short."""
+    from a2pr_core.algos import build_algorithm
+    from a2pr_core.checkpoint import checkpoint_bytes
+    from a2pr_core.config import TrainConfig
+    from a2pr_core.data.dataset import ObservationNormalizer
+
+    cfg = TrainConfig(algo="a2pr", task="hopper-medium-replay", steps=10_000, seed=3, eval_every=100,
+                      checkpoint_every=100, eval_episodes=4, mc_states=4, noise_sigmas=noise_sigmas, **train)  # type: ignore[arg-type]
+    algo = build_algorithm("a2pr", cfg.algo_config(), 11, 3, 1.0, "cpu", 0)
+    return checkpoint_bytes(algo, step=step, train_config=cfg, normalizer=ObservationNormalizer.identity(11),
+                            env_id="Hopper-v5", ref_min_score=HOPPER_REF[0], ref_max_score=HOPPER_REF[1])
+
+
+@pytest.fixture(scope="session")
+def checkpoint() -> bytes:
+    return make_checkpoint()
+
+
+@pytest.fixture(scope="session")
+def ray_cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """A local Ray (2 CPUs, no dashboard, loopback, its own temp dir) for the whole session."""
+    import ray
+
+    from services.evaluator.pool import init_ray
+
+    if ray.is_initialized():  # another fixture started one: share it
+        yield
+        return
+    os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+    temp = Path("/tmp") / f"a2pr-ray-{os.getpid()}"  # short: Ray's socket paths have a length limit
+    init_ray(num_cpus=2, temp_dir=str(temp))
+    try:
+        yield
+    finally:
+        ray.shutdown()
+
+
+@pytest.fixture(scope="session")
+def pool(ray_cluster: None) -> Iterator[object]:
+    """Two evaluator actors, shared by the pool tests (a test that kills one leaves a replacement)."""
+    from services.evaluator.pool import EvaluatorPool
+
+    p = EvaluatorPool(2, base_seed=0)
+    p.wait_ready()
+    try:
+        yield p
+    finally:
+        p.close()

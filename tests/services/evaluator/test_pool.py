@@ -1,0 +1,82 @@
+"""EvaluatorPool on a real local Ray (2 CPUs): merged reports, a killed actor, a failing item."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import ray
+
+from services.evaluator.actors import EvaluatorWorker, WorkItem
+from services.evaluator.pool import EvalPlan, EvaluatorPool, plan_items
+
+from .conftest import HOPPER_REF
+
+
+def test_plan_items_split_every_kind_over_the_actors() -> None:
+    items = plan_items("r", 100, EvalPlan(episodes=5, mc_states=3, noise_sigmas=(0.1, 1.0), seed=2), parts=2)
+    by_kind = {}
+    for it in items:
+        by_kind.setdefault((it.kind, it.noise_sigma), []).extend(it.indices)
+    assert by_kind == {("value", 0.0): [0, 1, 2], ("returns", 0.0): [0, 1, 2, 3, 4],
+                       ("noisy", 0.1): [0, 1, 2, 3, 4], ("noisy", 1.0): [0, 1, 2, 3, 4]}
+    assert len(items) == 8 and all(it.seed == 2 and it.step == 100 for it in items)
+    assert [it.item_id for it in items] == list(range(8))
+
+
+def test_all_three_kinds_per_checkpoint_identical_to_one_worker(pool: EvaluatorPool, checkpoint: bytes) -> None:
+    plan = EvalPlan(episodes=6, mc_states=4, noise_sigmas=(0.5,), seed=3)
+    out = pool.evaluate("run-a", checkpoint, plan)
+    assert out.step == 5000 and not out.failed and out.errors == 0
+    kinds = [(r.kind, r.noise_sigma) for r in out.reports]
+    assert kinds == [("returns", 0.0), ("value", 0.0), ("noisy", 0.5)]
+    for r in out.reports:
+        assert all(math.isfinite(v) for v in r.metrics.values()), r.metrics
+    assert out.reports[0].metrics["episodes"] == 6 and out.reports[1].metrics["states"] == 4
+    assert out.episodes == 16 and out.env_steps > 0
+    # Bit-identical to one plain worker doing everything.
+    worker = EvaluatorWorker(0)
+    eps = worker.run(WorkItem("x", 5000, "returns", tuple(range(6)), seed=3), checkpoint).episodes
+    assert out.reports[0].details["returns"] == [e.episode_return for e in eps]
+    vals = worker.run(WorkItem("x", 5000, "value", tuple(range(4)), seed=3), checkpoint).samples
+    assert out.reports[1].details["true_values"] == [s.true_value for s in vals]
+    assert out.reports[0].metrics["normalized_score"] == 100 * (
+        (sum(e.episode_return for e in eps) / 6 - HOPPER_REF[0]) / (HOPPER_REF[1] - HOPPER_REF[0])
+    ) or math.isclose(out.reports[0].metrics["normalized_score"],
+                      100 * ((sum(e.episode_return for e in eps) / 6 - HOPPER_REF[0]) / (HOPPER_REF[1] - HOPPER_REF[0])))
+
+
+def test_killed_actor_is_replaced_and_the_result_is_complete(pool: EvaluatorPool, checkpoint: bytes) -> None:
+    victim = pool.actors[0]
+    ray.get(victim.describe.remote())
+    killed = threading.Event()
+
+    def kill_soon() -> None:
+        time.sleep(0.4)  # the evaluation below takes several seconds: this lands mid-way
+        ray.kill(victim)
+        killed.set()
+
+    threading.Thread(target=kill_soon, daemon=True).start()
+    plan = EvalPlan(episodes=60, mc_states=30, noise_sigmas=(0.5,), seed=1)
+    out = pool.evaluate("run-kill", checkpoint, plan, step=200, items_per_kind=6)
+    assert killed.is_set()
+    assert out.actors_replaced >= 1 and out.errors >= 1 and out.retries >= 1 and not out.failed
+    counts = {(r.kind, r.noise_sigma): r.metrics.get("episodes", r.metrics.get("states")) for r in out.reports}
+    assert counts == {("returns", 0.0): 60, ("value", 0.0): 30, ("noisy", 0.5): 60}
+    assert pool.size == 2 and pool.actors[0] is not victim
+    assert [d["worker_index"] for d in pool.wait_ready()] == [0, 1]
+
+
+def test_a_failing_item_fails_its_kind_only_and_the_pool_goes_on(pool: EvaluatorPool, checkpoint: bytes) -> None:
+    tampered = bytearray(checkpoint)
+    tampered[-10] ^= 0xFF  # header intact (the driver can read the step), tensors fail the checksum
+    bad = EvaluatorPool.__new__(EvaluatorPool)  # same actors, fewer retries
+    bad.__dict__.update(pool.__dict__)
+    bad.max_retries = 1
+    out = bad.evaluate("run-bad", bytes(tampered), EvalPlan(episodes=2, mc_states=2), step=300)
+    assert out.reports == [] and set(out.failed) == {("returns", 0.0), ("value", 0.0)}
+    assert "checksum" in out.failed[("returns", 0.0)]
+    assert out.errors >= 2 and out.actors_replaced == 0
+    good = pool.evaluate("run-bad", checkpoint, EvalPlan(episodes=2, mc_states=0), step=400)
+    assert [r.kind for r in good.reports] == ["returns"] and not good.failed
