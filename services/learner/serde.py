@@ -1,7 +1,7 @@
 """Protobuf <-> domain conversions for ``a2pr.v1``, as ``x_to_proto`` / ``x_from_proto`` pairs.
 
 The domain side is ``services.records``. ``x_from_proto`` does no validation beyond what the
-wire format implies (an unknown enum value raises ``ValueError`` naming the field); range and
+wire format implies (an unknown enum value raises ``DecodeError`` naming the field); range and
 consistency checks are the handler's job.
 """
 
@@ -25,6 +25,15 @@ from services.records import (
     TrainingProgress,
     TrainingSpec,
 )
+
+
+class DecodeError(ValueError):
+    """A message cannot be represented in the domain (an unknown enum value); names the field."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+
 
 # ----------------------------------------------------------------------------------- scalars
 
@@ -98,7 +107,7 @@ def run_state_from_proto(value: int, field: str = "state") -> RunState:
         return _RUN_STATES_BACK[value]
     except KeyError:
         names = [learner_pb2.RunState.Name(v) for v in _RUN_STATES_BACK]
-        raise ValueError(f"{field}: unknown run state {value}; expected one of {names}") from None
+        raise DecodeError(field, f"unknown run state {value}; expected one of {names}") from None
 
 
 def eval_kind_to_proto(kind: EvalKind) -> int:
@@ -110,7 +119,7 @@ def eval_kind_from_proto(value: int, field: str = "kind") -> EvalKind:
         return _EVAL_KINDS_BACK[value]
     except KeyError:
         names = [telemetry_pb2.EvalKind.Name(v) for v in _EVAL_KINDS_BACK]
-        raise ValueError(f"{field}: unknown evaluation kind {value}; expected one of {names}") from None
+        raise DecodeError(field, f"unknown evaluation kind {value}; expected one of {names}") from None
 
 
 # ----------------------------------------------------------------------------------- records

@@ -1,9 +1,9 @@
 """The ``a2pr.v1.Learner`` gRPC servicer: proto -> handler -> proto, nothing else.
 
 Domain exceptions become status codes here, at the edge: InvalidArgument -> INVALID_ARGUMENT,
-NotFound -> NOT_FOUND, ResourceExhausted -> RESOURCE_EXHAUSTED. A malformed enum or any other
-``ValueError`` from decoding is INVALID_ARGUMENT; anything unexpected is logged and INTERNAL,
-and the server keeps serving.
+NotFound -> NOT_FOUND, ResourceExhausted -> RESOURCE_EXHAUSTED, and an undecodable field
+(serde.DecodeError, e.g. an unknown enum value) -> INVALID_ARGUMENT; anything unexpected is
+logged and INTERNAL, and the server keeps serving.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ _CODES: tuple[tuple[type[Exception], grpc.StatusCode], ...] = (
     (InvalidArgument, grpc.StatusCode.INVALID_ARGUMENT),
     (NotFound, grpc.StatusCode.NOT_FOUND),
     (ResourceExhausted, grpc.StatusCode.RESOURCE_EXHAUSTED),
-    (ValueError, grpc.StatusCode.INVALID_ARGUMENT),
+    (serde.DecodeError, grpc.StatusCode.INVALID_ARGUMENT),
 )
 
 
