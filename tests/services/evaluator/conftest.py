@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 HOPPER_REF = (-20.272305, 3234.3)
+_ALGO: object = None
 
 
 def make_checkpoint(step: int = 5000, noise_sigmas: tuple[float, ...] = (0.5,), **train: object) -> bytes:
@@ -20,9 +21,14 @@ def make_checkpoint(step: int = 5000, noise_sigmas: tuple[float, ...] = (0.5,), 
     from a2pr_core.config import TrainConfig
     from a2pr_core.data.dataset import ObservationNormalizer
 
-    cfg = TrainConfig(algo="a2pr", task="hopper-medium-replay", steps=10_000, seed=3, eval_every=100,
-                      checkpoint_every=100, eval_episodes=4, mc_states=4, noise_sigmas=noise_sigmas, **train)  # type: ignore[arg-type]
-    algo = build_algorithm("a2pr", cfg.algo_config(), 11, 3, 1.0, "cpu", 0)
+    fields: dict[str, object] = {"eval_every": 100, "checkpoint_every": 100, "eval_episodes": 4, "mc_states": 4}
+    fields.update(train)
+    cfg = TrainConfig(algo="a2pr", task="hopper-medium-replay", steps=10_000, seed=3, noise_sigmas=noise_sigmas,
+                      **fields)  # type: ignore[arg-type]
+    global _ALGO
+    if _ALGO is None:  # building the networks takes seconds: once per session
+        _ALGO = build_algorithm("a2pr", cfg.algo_config(), 11, 3, 1.0, "cpu", 0)
+    algo = _ALGO
     return checkpoint_bytes(algo, step=step, train_config=cfg, normalizer=ObservationNormalizer.identity(11),
                             env_id="Hopper-v5", ref_min_score=HOPPER_REF[0], ref_max_score=HOPPER_REF[1])
 
