@@ -21,6 +21,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "services.cli.learner",
     "services.cli.runs",
     "services.cli.up",
+    "services.cli.bench",
     "services.cli.evaluator",
     "services.cli.suite",
 )

@@ -1,0 +1,94 @@
+"""``a2pr bench``: speed figures as JSON (never asserted in tests).
+
+Sub-commands: ``train`` (learner steps/s, FLOPs, matmul utilization, batch and dataset size,
+memory, stacked seeds) and ``data`` (dataset generation). Each sub-command is one ``_add_*``
+function and one handler, so another can be added with a small edit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def _ints(text: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected integers separated by commas, got {text!r}") from None
+
+
+def _names(text: str) -> list[str]:
+    return [x.strip() for x in text.split(",") if x.strip()]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("bench", help="benchmarks: learner and dataset speed (JSON)")
+    sub = parser.add_subparsers(dest="bench_command", metavar="BENCH_COMMAND")
+    _add_train(sub)
+    _add_data(sub)
+    parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
+
+
+def _emit(result: dict[str, Any], out: Path | None) -> int:
+    text = json.dumps(result, indent=2)
+    print(text)
+    if out is not None:
+        out.write_text(text + "\n")
+    return 0
+
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="gradient steps/s, FLOPs, matmul utilization, memory, stacked seeds",
+                       description="Learner throughput on synthetic Hopper-shaped data (obs 11, act 3).")
+    p.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:N")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default: 1)")
+    p.add_argument("--seconds", type=float, default=5.0, help="measuring time per figure (default: 5)")
+    p.add_argument("--cases", type=_names, default=None,
+                   help="comma-separated, from a2pr-official,a2pr-paper-arch,a2pr-paper,td3bc,iql (default: all)")
+    p.add_argument("--batch-sizes", type=_ints, default=[256, 1024], help="default: 256,1024")
+    p.add_argument("--dataset-sizes", type=_ints, default=[100_000, 2_000_000], help="default: 100000,2000000")
+    p.add_argument("--seeds", type=int, default=5, help="stacked seeds to compare with one seed (1: skip)")
+    p.add_argument("--no-flop-counter", action="store_true", help="skip torch's FlopCounterMode cross-check")
+    p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    p.set_defaults(func=cmd_train)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from a2pr_core.bench import CASES, bench_train
+
+    cases = args.cases or list(CASES)
+    unknown = [c for c in cases if c not in CASES]
+    if unknown:
+        print(f"a2pr bench train: --cases: unknown {unknown}; accepted: {list(CASES)}", file=sys.stderr)
+        return 2
+    try:
+        result = bench_train(
+            device=args.device, threads=args.threads, seconds=args.seconds, cases=cases,
+            batch_sizes=args.batch_sizes, dataset_sizes=args.dataset_sizes, seeds=args.seeds,
+            flop_counter=not args.no_flop_counter, log=lambda m: print(f"... {m}", file=sys.stderr, flush=True),
+        )
+    except ValueError as exc:
+        print(f"a2pr bench train: {exc}", file=sys.stderr)
+        return 2
+    return _emit(result, args.out)
+
+
+def _add_data(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("data", help="dataset generation transitions/s",
+                       description="Times the dataset factory's in-memory generation.")
+    p.add_argument("--names", type=_names, default=["hopper-random", "maze"],
+                   help="datasets (default: hopper-random,maze; zoo-based ones need a trained zoo)")
+    p.add_argument("--size", type=int, default=20_000, help="transitions per dataset (default: 20000)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    p.set_defaults(func=cmd_data)
+
+
+def cmd_data(args: argparse.Namespace) -> int:
+    from a2pr_core.bench import bench_data
+
+    return _emit(bench_data(args.names, args.size, args.seed), args.out)
