@@ -400,10 +400,11 @@ class LearnerHandler:
             info = CheckpointInfo(step=step, size_bytes=st.st_size, written_at=st.st_mtime, file_name=path.name)
         except OSError:
             info = CheckpointInfo(step=step, size_bytes=0, written_at=time.time(), file_name=path.name)
+        # Durable records first (registry, MCAP flush), then tell streams and watchers.
         self.registry.update_checkpoint(active.run_id, step)
+        self._telemetry_for(active.run_id).sink.on_checkpoint(info)
         active.checkpoints.notify()
         active.events.publish(RunEvent(checkpoint=info))
-        self._telemetry_for(active.run_id).sink.on_checkpoint(info)
 
     # --------------------------------------------------------------------------- telemetry
 

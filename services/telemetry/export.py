@@ -50,8 +50,11 @@ def read_messages(paths: Sequence[Path], topics: Sequence[str] | None = None) ->
                     record = next(records)
                 except StopIteration:
                     break
-                except (EndOfFile, McapError, struct.error, ValueError) as exc:
-                    log.warning("%s: stopped reading at a damaged or unfinished record (%s)", path, exc)
+                except EndOfFile:
+                    log.info("%s: the file ends without a footer (its writer did not finish it)", path)
+                    break
+                except (McapError, struct.error, ValueError) as exc:
+                    log.warning("%s: stopped reading at a damaged record (%s)", path, exc)
                     break
                 if isinstance(record, Schema):
                     schemas[record.id] = record
