@@ -51,9 +51,11 @@ class LearnerProcess:
     """``a2pr learner serve`` with free ports (or ``port``), its output in ``log_path``."""
 
     def __init__(self, root: Path, data_dir: Path, log_path: Path, args: Sequence[str] = (),
-                 env: dict[str, str] | None = None, port: int = 0, metrics: bool = True) -> None:
+                 env: dict[str, str] | None = None, port: int = 0, metrics: bool = True,
+                 fsize_limit: int | None = None) -> None:
         self.root, self.data_dir, self.log_path = root, data_dir, log_path
         self.args, self.env, self.port, self.metrics = list(args), env, port, metrics
+        self.fsize_limit = fsize_limit
         self.proc: subprocess.Popen[bytes] | None = None
         self.address = ""
         self.metrics_url: str | None = None
@@ -65,7 +67,7 @@ class LearnerProcess:
         offset = self.log_path.stat().st_size if self.log_path.exists() else 0
         log = open(self.log_path, "ab")  # noqa: SIM115 (the child holds it)
         self.proc = subprocess.Popen(cmd, cwd=REPO, env=child_env(self.env), stdout=log, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
+                                     start_new_session=True, preexec_fn=self._limits if self.fsize_limit else None)
         log.close()
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
@@ -82,6 +84,13 @@ class LearnerProcess:
             time.sleep(0.1)
         self.kill(signal.SIGKILL)
         raise RuntimeError(f"learner did not start within {timeout} s:\n{self.log_path.read_text()[-3000:]}")
+
+    def _limits(self) -> None:
+        """In the child: files may not grow past ``fsize_limit`` (a write fails with EFBIG)."""
+        import resource
+
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (self.fsize_limit, self.fsize_limit))
 
     @property
     def pid(self) -> int:
