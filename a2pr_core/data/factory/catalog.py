@@ -274,8 +274,12 @@ def generate(name: str, *, size: int, seed: int, progress: bool = True) -> tuple
         steps = [0] + [int(f[len("step_"):-len(".safetensors")]) for f, _ in chain[1:]]
         chosen = [c for c, s in zip(chain, steps) if s < medium_step] or chain
         sizes = _split(size, len(chosen))
-        plan = [(f"{'uniform random actions (SAC warm-up)' if f == 'random' else f'zoo {env} snapshot ' + f + ', stochastic'}",
-                 p, n) for (f, p), n in zip(chosen, sizes) if n > 0]
+        plan = []
+        for (label, policy), n in zip(chosen, sizes):
+            desc = ("uniform random actions (SAC warm-up)" if label == "random"
+                    else f"zoo {env} snapshot {label}, stochastic")
+            if n > 0:
+                plan.append((desc, policy, n))
     else:  # pragma: no cover - the catalog lists no other kind
         raise ValueError(f"kind: unknown dataset kind {kind!r}")
 
