@@ -9,6 +9,7 @@ consumer never blocks training.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
@@ -155,6 +156,7 @@ class LearnerHandler:
         telemetry_linger_s: float = 600.0,
         poll_s: float = 0.5,
         trainer_factory: Callable[..., Any] | None = None,
+        max_streams: int = 24,
     ) -> None:
         self.root_dir = Path(root_dir).resolve()
         self.data_dir = Path(data_dir).resolve() if data_dir is not None else default_data_dir().resolve()
@@ -171,6 +173,8 @@ class LearnerHandler:
         self.telemetry_linger_s = telemetry_linger_s
         self.poll_s = poll_s
         self._trainer_factory = trainer_factory
+        self.max_streams = max_streams
+        self._open_streams = 0
         self._lock = threading.RLock()
         self._active: dict[str, _ActiveRun] = {}
         self._telemetry: dict[str, _RunTelemetry] = {}
@@ -493,6 +497,26 @@ class LearnerHandler:
 
     # ----------------------------------------------------------------------------- streams
 
+    @contextlib.contextmanager
+    def _stream_slot(self) -> Iterator[None]:
+        """Each open stream holds a server thread; past ``max_streams`` new streams are refused
+        so that unary calls always find a thread."""
+        with self._lock:
+            if self._open_streams >= self.max_streams:
+                raise ResourceExhausted(
+                    "streams", f"{self._open_streams} streams are open, the learner's limit is {self.max_streams}"
+                )
+            self._open_streams += 1
+        if self.metrics is not None:
+            self.metrics.watchers.inc()
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._open_streams -= 1
+            if self.metrics is not None:
+                self.metrics.watchers.dec()
+
     def watch_run(
         self, run_id: str, include_history: bool = False, is_active: Callable[[], bool] = lambda: True
     ) -> Iterator[RunEvent]:
@@ -500,9 +524,13 @@ class LearnerHandler:
         self._get(run_id)
         with self._lock:
             active = self._active.get(run_id)
+        with self._stream_slot():
+            yield from self._watch(run_id, active, include_history, is_active)
+
+    def _watch(
+        self, run_id: str, active: _ActiveRun | None, include_history: bool, is_active: Callable[[], bool]
+    ) -> Iterator[RunEvent]:
         sub = active.events.subscribe() if active is not None else None
-        if self.metrics is not None:
-            self.metrics.watchers.inc()
         try:
             yield RunEvent(run=self.get_run(run_id))
             if include_history:
@@ -519,8 +547,6 @@ class LearnerHandler:
         finally:
             if sub is not None and active is not None:
                 active.events.unsubscribe(sub)
-            if self.metrics is not None:
-                self.metrics.watchers.dec()
 
     def stream_checkpoints(
         self,
@@ -538,9 +564,7 @@ class LearnerHandler:
             active = self._active.get(run_id)
         sent_up_to = from_step - 1
         generation = -1
-        if self.metrics is not None:
-            self.metrics.watchers.inc()
-        try:
+        with self._stream_slot():
             while is_active() and not self._closing.is_set():
                 ended = active is None or active.done.is_set()
                 if active is not None:
@@ -564,9 +588,6 @@ class LearnerHandler:
                     return
                 assert active is not None
                 active.checkpoints.wait(generation, self.poll_s)
-        finally:
-            if self.metrics is not None:
-                self.metrics.watchers.dec()
 
     # -------------------------------------------------------------------------- evaluation
 

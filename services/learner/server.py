@@ -100,6 +100,7 @@ def serve(
         mcap=mcap,
         make_missing_datasets=make_missing_datasets,
         trainer_factory=trainer_factory,
+        max_streams=max(1, max_workers - 8),  # streams hold a thread each: keep some for unary calls
     )
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=max_workers, thread_name_prefix="a2pr-grpc"),

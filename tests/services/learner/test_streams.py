@@ -69,3 +69,20 @@ def test_an_empty_file_is_one_last_chunk(tmp_path: Path) -> None:
     path.write_bytes(b"")
     (chunk,) = checkpoint_chunks(path, 0)
     assert chunk.last and chunk.data == b"" and chunk.total_size == 0
+
+
+def test_streams_past_the_limit_are_refused_and_slots_come_back(tmp_path: Path, data_dir: Path) -> None:
+    from services.learner.handler import LearnerHandler, ResourceExhausted
+    from services.records import TrainingSpec
+
+    handler = LearnerHandler(tmp_path / "root", data_dir=data_dir, max_streams=1)
+    try:
+        handler.registry.create_run("r1", TrainingSpec(algorithm="a2pr", task="hopper-random", steps=10), {}, {}, 10)
+        first = handler.watch_run("r1")
+        assert next(first).run is not None  # holds the only slot while suspended
+        with pytest.raises(ResourceExhausted, match="^streams: "):
+            next(handler.stream_checkpoints("r1"))
+        first.close()
+        assert [e.run.run_id for e in handler.watch_run("r1") if e.run] == ["r1"]
+    finally:
+        handler.close()
