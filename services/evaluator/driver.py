@@ -494,20 +494,24 @@ def run_evaluator(
     data_dir: str | os.PathLike[str] | None = None,
     ray_temp_dir: str | None = None,
     on_ready: Callable[[EvaluatorDriver], None] | None = None,
+    pool: EvaluatorPool | None = None,
 ) -> None:
     """Run the evaluator until ``stop_event`` is set (or forever): follow the runs on the learner
     at ``learner_address`` (all active runs, or ``runs``), evaluate their checkpoints on
     ``num_actors`` Ray actors (local Ray with that many CPUs unless ``ray_address``), and serve
     ``/metrics`` on ``metrics_port`` (None: no endpoint; 0: a free port). ``on_ready`` gets the
-    driver once the pool is up (tests read ``driver.metrics_url`` there)."""
+    driver once the pool is up (tests read ``driver.metrics_url`` there). ``pool``: use this
+    pool (and its Ray) instead of starting one; it is left open."""
     import ray
 
     from services.learner.client import LearnerClient
     from services.telemetry.prometheus_sink import MetricsServer
 
-    started_ray = not ray.is_initialized()
-    init_ray(ray_address, num_cpus=None if ray_address else num_actors, temp_dir=ray_temp_dir)
-    pool = EvaluatorPool(num_actors)
+    own_pool = pool is None
+    started_ray = own_pool and not ray.is_initialized()
+    if pool is None:
+        init_ray(ray_address, num_cpus=None if ray_address else num_actors, temp_dir=ray_temp_dir)
+        pool = EvaluatorPool(num_actors)
     metrics = EvaluatorMetrics()
     server = MetricsServer(metrics.registry, host=metrics_host, port=metrics_port) if metrics_port is not None else None
     client = LearnerClient(learner_address)
@@ -524,7 +528,8 @@ def run_evaluator(
         driver.stop_event.set()
         client.close()
         driver.close()
-        pool.close()
+        if own_pool:
+            pool.close()
         if server is not None:
             server.close()
         if started_ray:

@@ -57,9 +57,10 @@ def ray_cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
         ray.shutdown()
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def pool(ray_cluster: None) -> Iterator[object]:
-    """Two evaluator actors, shared by the pool tests (a test that kills one leaves a replacement)."""
+    """Two evaluator actors (both CPUs of the session's Ray), shared by the evaluator tests (a
+    test that kills one leaves a replacement); released after this package's tests."""
     from services.evaluator.pool import EvaluatorPool
 
     p = EvaluatorPool(2, base_seed=0)

@@ -13,12 +13,12 @@ from services.evaluator.driver import EvaluatorDriver, run_evaluator
 from services.learner.client import LearnerClient
 
 
-def test_learner_and_evaluator_end_to_end(learner, ray_cluster) -> None:
+def test_learner_and_evaluator_end_to_end(learner, pool) -> None:
     ready: list[EvaluatorDriver] = []
     stop = threading.Event()
     thread = threading.Thread(
         target=run_evaluator, args=(learner.address,),
-        kwargs=dict(num_actors=2, metrics_port=0, stop_event=stop, max_steps=40, on_ready=ready.append),
+        kwargs=dict(pool=pool, metrics_port=0, stop_event=stop, max_steps=40, on_ready=ready.append),
         daemon=True,
     )
     thread.start()
