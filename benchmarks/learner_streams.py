@@ -3,7 +3,7 @@
 Runs a real learner on 127.0.0.1 and trains A2PR (official architecture) on a synthetic
 Hopper-shaped dataset, first with no consumer, then with a WatchRun reader, a checkpoint
 stream reader that reassembles every checkpoint, and a checkpoint stream that never reads.
-Prints steps/s of each and the stream's MB/s. Figures, not assertions::
+Prints steps/s of each (no consumer, consumers, no consumer again) and the stream's MB/s. Figures, not assertions::
 
     python benchmarks/learner_streams.py --steps 400 --batch-size 256
 """
@@ -63,6 +63,7 @@ def _train(client, args, consumers: bool) -> tuple[float, dict[str, float]]:
         stalled = client._stub.StreamCheckpoints(learner_pb2.StreamCheckpointsRequest(run_id=run.run_id))  # never read
     rates = []
     t0 = time.perf_counter()
+    cpu0 = time.process_time()
     for event in client.watch(run.run_id):
         if event.progress is not None and event.progress.step > args.log_every:  # skip warm-up window
             rates.append(event.progress.steps_per_second)
@@ -72,6 +73,7 @@ def _train(client, args, consumers: bool) -> tuple[float, dict[str, float]]:
     if stalled is not None:
         stalled.cancel()
     extra["wall_s"] = wall
+    extra["cpu_ms_per_step"] = 1000 * (time.process_time() - cpu0) / args.steps
     return sum(rates) / max(len(rates), 1), extra
 
 
@@ -98,6 +100,7 @@ def main() -> None:
             client = LearnerClient(server.address)
             alone, e0 = _train(client, args, consumers=False)
             watched, e1 = _train(client, args, consumers=True)
+            again, e2 = _train(client, args, consumers=False)  # A/B/A: shared machines drift
             runs = client.list()
             t0 = time.perf_counter()
             total = sum(len(b.data) for b in client.stream_checkpoints(runs[-1].run_id, existing_only=True))
@@ -106,10 +109,12 @@ def main() -> None:
         finally:
             server.stop()
     print(f"A2PR official architecture, batch {args.batch_size}, torch threads 1, {os.cpu_count()} CPUs")
-    print(f"steps/s, no consumer:                                   {alone:8.1f}  (run wall {e0['wall_s']:.1f} s)")
-    print(f"steps/s, watcher + following stream + stalled stream:  {watched:8.1f}  (run wall {e1['wall_s']:.1f} s, "
-          f"{e1.get('watch_events', 0):.0f} events)")
-    print(f"checkpoint stream of a finished run: {total / 1e6:.1f} MB in {seconds:.2f} s = {total / 1e6 / seconds:.0f} MB/s")
+    print("process CPU per step counts everything in this process: training, serving, and the consumers' own reading")
+    for label, rate, e in (("no consumer", alone, e0), ("watcher + following stream + stalled stream", watched, e1),
+                           ("no consumer again", again, e2)):
+        print(f"{label:<46} {rate:7.1f} steps/s  {e['cpu_ms_per_step']:6.1f} CPU ms/step  (wall {e['wall_s']:.1f} s)")
+    print(f"load average at the end: {os.getloadavg()[0]:.1f}")
+    print(f"checkpoint stream of a finished run (existing_only): {total / 1e6:.1f} MB in {seconds:.2f} s = {total / 1e6 / seconds:.0f} MB/s")
 
 
 if __name__ == "__main__":
