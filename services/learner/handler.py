@@ -29,7 +29,8 @@ from a2pr_core.data import load_dataset
 from a2pr_core.data.factory import catalog
 from a2pr_core.data.paths import default_data_dir
 from a2pr_core.envs.tasks import parse_task
-from a2pr_core.training import Trainer
+from a2pr_core.evaluation import EvalReport
+from a2pr_core.training import Trainer, TrainingCallbacksBase
 from services.learner.registry import RunRegistry
 from services.learner.streams import CHUNK_SIZE, Broadcaster, CheckpointSignal, checkpoint_chunks
 from services.records import (
@@ -113,8 +114,9 @@ class _RunTelemetry:
         self.last_used = time.monotonic()
 
 
-class _RunCallbacks:
-    """The core Trainer's callbacks for one run (``a2pr_core.training.TrainingCallbacks``)."""
+class _RunCallbacks(TrainingCallbacksBase):
+    """The core Trainer's callbacks for one run; they run on the training thread and only
+    append to queues, write the registry and the telemetry sinks."""
 
     def __init__(self, handler: LearnerHandler, active: _ActiveRun, total_steps: int) -> None:
         self.handler = handler
@@ -127,7 +129,7 @@ class _RunCallbacks:
     def on_checkpoint(self, step: int, path: Path) -> None:
         self.handler._on_checkpoint(self.active, step, Path(path))
 
-    def on_eval(self, step: int, report: Any) -> None:
+    def on_eval(self, step: int, report: EvalReport) -> None:
         result = eval_result_from_report(report, evaluator="learner")
         self.handler._record_results(self.active.run_id, [result])
 
