@@ -30,7 +30,7 @@ EVAL_SEED_OFFSET = 100
 # Environments stepped side by side.
 DEFAULT_BATCH = 16
 # Rows of every policy / critic forward during evaluation (the batch-shape invariance above).
-FORWARD_ROWS = 8
+FORWARD_ROWS = 16
 
 
 class Actor(Protocol):
@@ -120,6 +120,10 @@ class _Rollout:
         self.estimate = float("nan")
 
 
+def _unchanged(ro: _Rollout, o: np.ndarray) -> np.ndarray:
+    return o
+
+
 def _roll(
     policy: Actor,
     envs: list[Any],
@@ -157,7 +161,10 @@ def _roll(
         active = [k for k in range(len(envs)) if slots[k] is not None]
         if not active:
             break
-        rows = np.stack([seen(slots[k], obs[k]) for k in active])  # type: ignore[arg-type]
+        if seen is _unchanged:
+            rows = obs[active] if len(active) < len(envs) else obs
+        else:
+            rows = np.stack([seen(slots[k], obs[k]) for k in active])  # type: ignore[arg-type]
         actions = _blocked(policy.act, rows)
         if on_first_action is not None and fresh:
             pos = {k: j for j, k in enumerate(active)}
@@ -209,11 +216,11 @@ def run_episodes(
         ro.rng = np.random.default_rng([ro.seed, 1])
         return ro.env.reset(seed=ro.seed)[0]
 
-    def seen(ro: _Rollout, o: np.ndarray) -> np.ndarray:
-        if noise_sigma > 0:
-            assert ro.rng is not None
-            return o + ro.rng.normal(0.0, noise_sigma, size=o.shape[0]).astype(np.float32)
-        return o
+    def noisy(ro: _Rollout, o: np.ndarray) -> np.ndarray:
+        assert ro.rng is not None
+        return o + ro.rng.normal(0.0, noise_sigma, size=o.shape[0]).astype(np.float32)
+
+    seen = noisy if noise_sigma > 0 else _unchanged
 
     pool = envs or EnvPool()
     try:
@@ -314,7 +321,7 @@ def monte_carlo_values(
     pool = envs or EnvPool()
     try:
         done = _roll(policy, pool.get(env_id, min(batch, len(indices))), indices, start,
-                     lambda ro, o: o, gamma, max_steps, on_first_action=first)
+                     _unchanged, gamma, max_steps, on_first_action=first)
     finally:
         if envs is None:
             pool.close()

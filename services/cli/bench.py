@@ -30,6 +30,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sub = parser.add_subparsers(dest="bench_command", metavar="BENCH_COMMAND")
     _add_train(sub)
     _add_data(sub)
+    from services.cli.bench_eval import add_eval_parser
+
+    add_eval_parser(sub)
     parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
 
 

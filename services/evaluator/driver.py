@@ -112,6 +112,8 @@ class RunFollow:
     skipped_all: list[int] = field(default_factory=list)
     evaluated: list[int] = field(default_factory=list)
     unreported: list[tuple[EvalResult, float]] = field(default_factory=list)  # (result, written_at)
+    # (step, kind, sigma, seconds from checkpoint written to result reported), newest last.
+    latencies: list[tuple[int, str, float, float]] = field(default_factory=list)
     thread: threading.Thread | None = None
     stream_done: bool = False
     dataset_states: Any = None  # (qpos, qvel) once loaded; False if unavailable
@@ -412,7 +414,10 @@ class EvaluatorDriver:
                     follow.recorded.add(result.key)
                     labels = (*follow.labels, result.kind.value, sigma_label(result.kind.value, result.noise_sigma))
                     self.metrics.results.labels(*labels).inc()
-                    self.metrics.latency.labels(*labels).observe(max(0.0, reported_at - written_at))
+                    latency = max(0.0, reported_at - written_at)
+                    self.metrics.latency.labels(*labels).observe(latency)
+                    follow.latencies.append((result.step, result.kind.value, result.noise_sigma, latency))
+                    del follow.latencies[:-1000]
             if duplicates:
                 log.info("run %s: %d of %d results were already recorded", follow.run_id, duplicates, len(results))
 

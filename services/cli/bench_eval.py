@@ -1,0 +1,291 @@
+"""``a2pr bench eval``: evaluation speed, as JSON (figures only, never asserted in tests).
+
+- raw MuJoCo: ``env.step`` with random actions in a tight loop (Hopper-v5), the ceiling;
+- one actor in this process: rollout episodes/s and env steps/s through the shared rollout code
+  (``a2pr_core.evaluation``, the code every actor runs), as a fraction of the raw rate;
+- Monte-Carlo true Q: seconds and env steps per start state;
+- the Ray pool with 1 and with ``--actors`` actors: episodes/s and env steps/s per checkpoint
+  (warm: checkpoint already loaded; and the first, cold one) and the speed-up;
+- checkpoint-to-result latency through the real service: an in-process learner on 127.0.0.1
+  trains a short run on a tiny dataset while the evaluator follows it.
+
+Without ``--checkpoint`` the policy is an untrained A2PR agent (official architecture), whose
+Hopper episodes end after ~35 steps: the figures then weigh resets and short episodes heavily.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def add_eval_parser(sub: argparse._SubParsersAction) -> None:
+    """Add ``eval`` to ``a2pr bench``'s sub-commands (``services.cli.bench``)."""
+    p = sub.add_parser("eval", help="evaluation speed: raw MuJoCo, per actor, Ray pool, service latency",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", type=Path, default=None, help="checkpoint to roll out (default: an untrained A2PR agent)")
+    p.add_argument("--episodes", type=int, default=64, help="episodes per measurement (default: 64)")
+    p.add_argument("--mc-states", type=int, default=32, help="Monte-Carlo start states (default: 32)")
+    p.add_argument("--actors", type=int, default=2, help="pool size for the multi-actor figure (default: 2)")
+    p.add_argument("--raw-steps", type=int, default=20000, help="env steps of the raw MuJoCo measurement")
+    p.add_argument("--repeats", type=int, default=3, help="repeats; the best is reported (default: 3)")
+    p.add_argument("--no-ray", action="store_true", help="skip the Ray pool figures")
+    p.add_argument("--no-service", action="store_true", help="skip the learner-to-evaluator latency")
+    p.add_argument("--service-steps", type=int, default=600, help="training steps of the latency run (default: 600)")
+    p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    p.set_defaults(func=cmd_bench_eval)
+
+
+def untrained_checkpoint(env_id: str = "Hopper-v5") -> bytes:
+    from a2pr_core.algos import build_algorithm
+    from a2pr_core.checkpoint import checkpoint_bytes
+    from a2pr_core.config import TrainConfig
+    from a2pr_core.data.dataset import ObservationNormalizer
+    from a2pr_core.training import environment_info
+
+    obs_dim, act_dim, max_action = environment_info(env_id)
+    cfg = TrainConfig(algo="a2pr", task="hopper-medium-replay", steps=1000)
+    algo = build_algorithm("a2pr", cfg.algo_config(), obs_dim, act_dim, max_action, "cpu", 0)
+    return checkpoint_bytes(algo, step=1000, train_config=cfg, normalizer=ObservationNormalizer.identity(obs_dim),
+                            env_id=env_id, ref_min_score=-20.272305, ref_max_score=3234.3)
+
+
+def raw_env_rate(env_id: str, steps: int, repeats: int) -> float:
+    """Env steps/s of ``env.step`` with random actions (reset on episode end)."""
+    from a2pr_core.envs.tasks import make_env
+
+    env = make_env(env_id)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (steps, *env.action_space.shape)).astype(np.float32)
+    best = 0.0
+    for r in range(repeats):
+        env.reset(seed=r)
+        t0 = time.perf_counter()
+        for a in actions:
+            _, _, term, trunc, _ = env.step(a)
+            if term or trunc:
+                env.reset()
+        best = max(best, steps / (time.perf_counter() - t0))
+    env.close()
+    return best
+
+
+def in_process(data: bytes, episodes: int, mc_states: int, repeats: int) -> dict[str, Any]:
+    """One actor's rates: the plain worker in this process (one torch thread)."""
+    from a2pr_core.envs.tasks import make_env
+    from services.evaluator.actors import EvaluatorWorker, WorkItem
+
+    worker = EvaluatorWorker(0)
+    worker.run(WorkItem("bench", 0, "returns", (0,), seed=0), data)  # load + warm up
+    best: dict[str, Any] = {}
+    for _ in range(repeats):
+        r = worker.run(WorkItem("bench", 0, "returns", tuple(range(episodes)), seed=0), data)
+        if not best or r.seconds < best["seconds"]:
+            best = {"seconds": r.seconds, "steps": r.env_steps, "lengths": [e.length for e in r.episodes],
+                    "seeds": [e.seed for e in r.episodes]}
+    # The same episodes (lengths and resets) with random actions and no policy: the env's share.
+    env = make_env(worker._checkpoint(("bench", 0), data)[0].env_id)  # type: ignore[attr-defined]
+    actions = np.random.default_rng(0).uniform(-1, 1, (best["steps"], *env.action_space.shape)).astype(np.float32)
+    env_only = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        n = 0
+        for seed, length in zip(best["seeds"], best["lengths"]):
+            env.reset(seed=seed)
+            for _ in range(length):
+                env.step(actions[n])
+                n += 1
+        env_only = min(env_only, time.perf_counter() - t0)
+    env.close()
+    mc_best = float("inf")
+    mc_steps = 0
+    for _ in range(repeats):
+        m = worker.run(WorkItem("bench", 0, "value", tuple(range(mc_states)), seed=0), data)
+        if m.seconds < mc_best:
+            mc_best, mc_steps = m.seconds, m.env_steps
+    worker.close()
+    return {
+        "episodes": episodes,
+        "mean_episode_length": best["steps"] / episodes,
+        "episodes_per_s": episodes / best["seconds"],
+        "env_steps_per_s": best["steps"] / best["seconds"],
+        "same_episodes_env_only_steps_per_s": best["steps"] / env_only,
+        "mc_seconds_per_state": mc_best / mc_states,
+        "mc_env_steps_per_state": mc_steps / mc_states,
+        "mc_env_steps_per_s": mc_steps / mc_best,
+    }
+
+
+def pool_rates(data: bytes, actors: int, episodes: int, mc_states: int, repeats: int) -> dict[str, Any]:
+    from services.evaluator.pool import EvalPlan, EvaluatorPool
+
+    pool = EvaluatorPool(actors)
+    try:
+        t0 = time.perf_counter()
+        pool.wait_ready()
+        startup = time.perf_counter() - t0
+        plan = EvalPlan(episodes=episodes, mc_states=0, seed=0)
+        cold = pool.evaluate("bench", data, plan, step=0)
+        warm = min((pool.evaluate("bench", data, plan, step=0) for _ in range(repeats)), key=lambda o: o.seconds)
+        full = pool.evaluate("bench", data, EvalPlan(episodes=10, mc_states=10, noise_sigmas=(1.0,), seed=0), step=1)
+        return {
+            "actors": actors,
+            "startup_seconds": startup,
+            "cold_checkpoint_seconds": cold.seconds,
+            "episodes_per_s": warm.episodes / warm.seconds,
+            "env_steps_per_s": warm.env_steps / warm.seconds,
+            "env_steps_per_s_per_actor": warm.env_steps / warm.seconds / actors,
+            "protocol_checkpoint_seconds": full.seconds,
+            "protocol_checkpoint": "10 episodes + 10 Monte-Carlo states + 10 noisy episodes (sigma 1), new checkpoint",
+        }
+    finally:
+        pool.close()
+
+
+def service_latency(actors: int, steps: int) -> dict[str, Any]:
+    """A short run on an in-process learner followed by the evaluator: seconds from each
+    checkpoint being written to its results being reported."""
+    import h5py
+    from services.evaluator.driver import run_evaluator
+    from services.evaluator.pool import EvaluatorPool
+    from services.learner.client import LearnerClient
+    from services.learner.server import serve
+
+    with tempfile.TemporaryDirectory(prefix="a2pr-bench-") as tmp:
+        data_dir = Path(tmp) / "data"
+        data_dir.mkdir()
+        with h5py.File(data_dir / "tiny-hopper.hdf5", "w") as f:
+            for k, v in _tiny_hopper().items():
+                f[k] = v
+        server = serve(port=0, root_dir=Path(tmp) / "root", metrics_port=None, data_dir=data_dir, mcap=False)
+        pool = EvaluatorPool(actors)
+        pool.wait_ready()
+        stop = threading.Event()
+        ready: list[Any] = []
+        thread = threading.Thread(target=run_evaluator, args=(server.address,),
+                                  kwargs={"pool": pool, "stop_event": stop, "on_ready": ready.append}, daemon=True)
+        thread.start()
+        client = LearnerClient(server.address)
+        try:
+            while not ready:
+                time.sleep(0.05)
+            driver = ready[0]
+            every = max(steps // 4, 1)
+            t0 = time.perf_counter()
+            run = client.start("a2pr", "hopper-random", steps, dataset="tiny-hopper.hdf5", overrides={"batch_size": 32},
+                               checkpoint_every=every, eval_every=every, eval_episodes=10, mc_states=10,
+                               noise_sigmas=(1.0,))
+            deadline = time.monotonic() + 600
+            while time.monotonic() < deadline:
+                time.sleep(0.1)
+                if client.get(run.run_id).state.ended and run.run_id in driver.follows and driver.idle():
+                    break
+            follow = driver.follows[run.run_id]
+            lat = [x[3] for x in follow.latencies]
+            by_step: dict[int, float] = {}
+            for step, _, _, seconds in follow.latencies:
+                by_step[step] = max(by_step.get(step, 0.0), seconds)
+            return {
+                "actors": actors,
+                "training_steps": steps,
+                "checkpoints_evaluated": sorted(follow.evaluated),
+                "checkpoints_skipped": sorted(follow.skipped_all),
+                "latency_seconds_per_checkpoint": {str(k): v for k, v in sorted(by_step.items())},
+                "latency_seconds_median": float(np.median(lat)) if lat else None,
+                "latency_seconds_max": max(lat) if lat else None,
+                "run_seconds": time.perf_counter() - t0,
+                "note": "the learner trains on the same CPUs while the evaluator works",
+            }
+        finally:
+            stop.set()
+            thread.join(timeout=60)
+            client.close()
+            pool.close()
+            server.stop()
+
+
+def _tiny_hopper(n: int = 600, seed: int = 0) -> dict[str, np.ndarray]:
+    import gymnasium as gym
+
+    env = gym.make("Hopper-v5")
+    rng = np.random.default_rng(seed)
+    keys = ("observations", "actions", "rewards", "terminals", "timeouts")
+    out: dict[str, list[Any]] = {k: [] for k in keys}
+    obs, _ = env.reset(seed=seed)
+    t = 0
+    for _ in range(n):
+        act = rng.uniform(-1, 1, 3).astype(np.float32)
+        nxt, r, term, trunc, _ = env.step(act)
+        t += 1
+        timeout = bool(trunc or t >= 50) and not term
+        for k, v in zip(keys, (obs, act, r, term, timeout)):
+            out[k].append(v)
+        obs = nxt
+        if term or timeout:
+            obs, _ = env.reset()
+            t = 0
+    env.close()
+    arrays = {k: np.asarray(v) for k, v in out.items()}
+    for k in ("observations", "actions", "rewards"):
+        arrays[k] = arrays[k].astype(np.float32)
+    arrays["terminals"] = arrays["terminals"].astype(bool)
+    arrays["timeouts"] = arrays["timeouts"].astype(bool)
+    arrays["timeouts"][-1] = True
+    return arrays
+
+
+def cmd_bench_eval(args: argparse.Namespace) -> int:
+    from a2pr_core.checkpoint import CheckpointError, read_checkpoint_meta
+    from a2pr_core.threads import configure_threads
+
+    configure_threads(1)
+    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    try:
+        data = args.checkpoint.read_bytes() if args.checkpoint else untrained_checkpoint()
+        meta = read_checkpoint_meta(data)
+    except (OSError, CheckpointError) as exc:
+        print(f"a2pr bench eval: {exc}", file=sys.stderr)
+        return 2
+    env_id = str(meta["env_id"])
+    out: dict[str, Any] = {
+        "env_id": env_id,
+        "policy": str(args.checkpoint) if args.checkpoint else "untrained a2pr (official architecture)",
+        "cpus": os.cpu_count(),
+        "torch_threads": 1,
+    }
+    raw = raw_env_rate(env_id, args.raw_steps, args.repeats)
+    out["raw_env_steps_per_s"] = raw
+    one = in_process(data, args.episodes, args.mc_states, args.repeats)
+    one["fraction_of_raw"] = one["env_steps_per_s"] / raw
+    one["fraction_of_same_episodes_env_only"] = one["env_steps_per_s"] / one["same_episodes_env_only_steps_per_s"]
+    out["actor_in_process"] = one
+    print(json.dumps({"progress": "in-process figures done"}), file=sys.stderr, flush=True)
+    if not args.no_ray:
+        import ray
+
+        from services.evaluator.pool import init_ray
+
+        init_ray(num_cpus=max(2, args.actors), temp_dir=str(Path(tempfile.gettempdir()) / f"a2pr-ray-bench-{os.getpid()}"))
+        try:
+            pools = [pool_rates(data, n, args.episodes, args.mc_states, args.repeats) for n in sorted({1, args.actors})]
+            out["pool"] = pools
+            if len(pools) == 2:
+                out["pool_speedup"] = pools[1]["episodes_per_s"] / pools[0]["episodes_per_s"]
+            if not args.no_service:
+                out["service"] = [service_latency(n, args.service_steps) for n in sorted({1, args.actors})]
+        finally:
+            ray.shutdown()
+    text = json.dumps(out, indent=2)
+    print(text)
+    if args.out:
+        args.out.write_text(text + "\n")
+    return 0
