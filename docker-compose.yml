@@ -19,6 +19,15 @@ x-a2pr-image: &a2pr-image
   restart: unless-stopped
   init: true
 
+# Ray's token authentication (on by default in Ray): the head refuses to start without a token,
+# and every node and driver must hold the same one. Put RAY_AUTH_TOKEN=<random secret> in .env
+# (docs/deploy.md); compose stops with this message when it is unset.
+x-ray-environment: &ray-environment
+  RAY_AUTH_TOKEN: "${RAY_AUTH_TOKEN:?set RAY_AUTH_TOKEN in .env to a random secret, e.g. the output of: python3 -c 'import secrets; print(secrets.token_hex(32))'}"
+  # Ray's /metrics (port 8080) answer without the token: Prometheus scrapes them on the compose
+  # network, and the port is not published.
+  RAY_AUTH_SKIP_METRICS: "1"
+
 services:
   learner:
     <<: *a2pr-image
@@ -69,6 +78,7 @@ services:
       - --metrics-port=9102
       - --metrics-host=0.0.0.0
       - --data-dir=/data/datasets
+    environment: *ray-environment
     ports:
       - "${A2PR_BIND_ADDRESS:-127.0.0.1}:${RAY_DASHBOARD_PORT:-8265}:8265"
     expose:
@@ -103,6 +113,7 @@ services:
       - --metrics-export-port=8080
       - --disable-usage-stats
       - --block
+    environment: *ray-environment
     expose:
       - "8080"
       - "52365"

@@ -41,11 +41,13 @@ LABEL org.opencontainers.image.title="a2pr" \
       org.opencontainers.image.description="A2PR offline RL: gRPC learner, Ray evaluators, MCAP and Prometheus telemetry" \
       ai.a2pr.torch-variant="${TORCH_VARIANT}"
 # One thread per torch process (evaluator actors are one CPU each); passive OpenMP waits.
+# RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=1: multi-node Ray (0 would pin every node and driver to
+# 127.0.0.1 and make workers refuse to join).
 ENV PATH=/opt/a2pr/bin:$PATH \
     PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 \
     OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OMP_WAIT_POLICY=PASSIVE \
     A2PR_LEARNER_ROOT=/data/runs A2PR_DATA_DIR=/data/datasets \
-    RAY_USAGE_STATS_ENABLED=0
+    RAY_USAGE_STATS_ENABLED=0 RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=1
 COPY --from=build /opt/a2pr /opt/a2pr
 COPY deploy/entrypoint.sh deploy/healthcheck.py /opt/a2pr/deploy/
 RUN useradd --create-home --uid 1000 a2pr \

@@ -13,6 +13,8 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
+import h5py
+import numpy as np
 import pytest
 import yaml
 
@@ -59,11 +61,15 @@ def interpolate(value: Any, env: Mapping[str, str]) -> Any:
     return _VAR.sub(sub, value)
 
 
+# The one variable the stack requires (Ray's cluster token); a stand-in for tests.
+REQUIRED_ENV = {"RAY_AUTH_TOKEN": "0" * 64}
+
+
 def load_compose(path: Path = COMPOSE_FILE, env: Mapping[str, str] | None = None) -> dict[str, Any]:
     """The compose file as compose reads it: YAML with merge keys, interpolated with ``env``
-    (default: no variables set, so every default applies)."""
+    (default: only the required variables set, so every default applies)."""
     raw = yaml.safe_load(path.read_text())
-    return interpolate(raw, env or {})
+    return interpolate(raw, REQUIRED_ENV if env is None else env)
 
 
 def command_of(service: Mapping[str, Any]) -> list[str]:
@@ -158,3 +164,16 @@ def require_binary(name: str) -> str:
     if os.environ.get("CI"):
         pytest.fail(msg)
     pytest.skip(msg)
+
+
+def tiny_d4rl_hopper(path: Path, n: int = 400, seed: int = 0) -> None:
+    """A D4RL-layout HDF5 file with Hopper's shapes (obs 11, act 3): enough to train on."""
+    rng = np.random.default_rng(seed)
+    timeouts = np.zeros(n, dtype=bool)
+    timeouts[49::50] = True
+    with h5py.File(path, "w") as f:
+        f["observations"] = rng.normal(0, 1, (n, 11)).astype(np.float32)
+        f["actions"] = rng.uniform(-1, 1, (n, 3)).astype(np.float32)
+        f["rewards"] = rng.normal(1, 0.5, n).astype(np.float32)
+        f["terminals"] = np.zeros(n, dtype=bool)
+        f["timeouts"] = timeouts

@@ -17,7 +17,8 @@ import yaml
 
 from tests.deploy.stack import (
     COMPOSE_FILE, DOCKERFILE, GPU_OVERRIDE, PROMETHEUS_CONFIG, PROVISIONING, REPO, command_of,
-    container_ports, dockerfile_copies, dockerignore_patterns, interpolate, load_compose, volume_mounts,
+    REQUIRED_ENV, container_ports, dockerfile_copies, dockerignore_patterns, interpolate, load_compose,
+    volume_mounts,
 )
 
 SCHEMA = json.loads((Path(__file__).parent / "compose_spec.json").read_text())
@@ -77,8 +78,19 @@ def test_schema_is_the_compose_spec() -> None:
 def test_compose_file_is_valid_as_written_and_interpolated() -> None:
     raw = yaml.safe_load(COMPOSE_FILE.read_text())
     validate(raw)
-    validate(interpolate(raw, {}))
-    validate(interpolate(raw, {"A2PR_BIND_ADDRESS": "0.0.0.0", "A2PR_TORCH_VARIANT": "cuda", "RAY_WORKER_CPUS": "8"}))
+    validate(interpolate(raw, REQUIRED_ENV))
+    validate(interpolate(raw, {**REQUIRED_ENV, "A2PR_BIND_ADDRESS": "0.0.0.0", "A2PR_TORCH_VARIANT": "cuda",
+                               "RAY_WORKER_CPUS": "8"}))
+
+
+def test_ray_token_is_required_and_shared_by_every_ray_node() -> None:
+    with pytest.raises(ValueError, match="RAY_AUTH_TOKEN"):
+        load_compose(env={})
+    services = load_compose(env={"RAY_AUTH_TOKEN": "t0k3n"})["services"]
+    for name in ("ray-head", "ray-worker"):
+        assert services[name]["environment"]["RAY_AUTH_TOKEN"] == "t0k3n"
+        assert services[name]["environment"]["RAY_AUTH_SKIP_METRICS"] == "1"
+    assert "environment" not in services["learner"]
 
 
 def test_gpu_override_is_valid_alone_and_merged() -> None:
@@ -89,7 +101,7 @@ def test_gpu_override_is_valid_alone_and_merged() -> None:
     assert set(override["services"]) <= set(merged["services"])
     gpu = merged["services"]["learner"]["deploy"]["resources"]["reservations"]["devices"][0]
     assert gpu["capabilities"] == ["gpu"]
-    assert load_compose(env={"A2PR_TORCH_VARIANT": "cuda"})["services"]["learner"]["build"]["args"] == {
+    assert load_compose(env={**REQUIRED_ENV, "A2PR_TORCH_VARIANT": "cuda"})["services"]["learner"]["build"]["args"] == {
         "TORCH_VARIANT": "cuda"
     }
 
@@ -160,13 +172,16 @@ def test_bind_mounts_exist(services: dict[str, Any]) -> None:
                 assert (REPO / src).exists(), f"{name}: bind mount {src} does not exist"
 
 
-def test_no_secret_in_the_file(services: dict[str, Any]) -> None:
-    for name, svc in services.items():
+def test_no_secret_in_the_file() -> None:
+    """A secret-looking setting is only ever a required variable from the user's environment."""
+    raw = yaml.safe_load(COMPOSE_FILE.read_text())
+    for name, svc in raw["services"].items():
         env = svc.get("environment", {})
         items = env.items() if isinstance(env, dict) else (e.partition("=")[::2] for e in env)
         for key, value in items:
             if re.search(r"PASSWORD|SECRET|TOKEN|API_KEY", key) and not key.endswith("__FILE"):
-                pytest.fail(f"{name}: {key}={value!r}: secrets go in the environment or a secrets file")
+                assert re.fullmatch(r"\$\{" + key + r":\?[^}]*\}", str(value)), (
+                    f"{name}: {key}={value!r}: secrets come from the environment (${{{key}:?...}})")
 
 
 # -- ports and volumes against the code ------------------------------------------------------
@@ -198,7 +213,7 @@ def test_ray_head_command_ports(services: dict[str, Any]) -> None:
     params = parse_ray_start(ray_args)
     assert params["head"] and params["dashboard_host"] == "0.0.0.0"
     ray_ports = {params["port"], params["dashboard_port"], params["metrics_export_port"],
-                 params["dashboard_agent_listen_port"]}
+                 params["dashboard_agent_listen_port"], params["ray_client_server_port"]}
     args = parse_a2pr(driver)
     assert args.command == "evaluator"
     assert args.ray_address == f"ray-head:{params['port']}"

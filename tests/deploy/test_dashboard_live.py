@@ -17,26 +17,13 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import h5py
-import numpy as np
 import pytest
 
-from tests.deploy.stack import dashboard, dashboard_targets, free_port, require_binary, substitute
+from tests.deploy.stack import (
+    dashboard, dashboard_targets, free_port, require_binary, substitute, tiny_d4rl_hopper,
+)
 
 TASK = "hopper-random"
-
-
-def tiny_d4rl_hopper(path: Path, n: int = 400, seed: int = 0) -> None:
-    """A D4RL-layout HDF5 file with Hopper's shapes (obs 11, act 3): enough to train on."""
-    rng = np.random.default_rng(seed)
-    timeouts = np.zeros(n, dtype=bool)
-    timeouts[49::50] = True
-    with h5py.File(path, "w") as f:
-        f["observations"] = rng.normal(0, 1, (n, 11)).astype(np.float32)
-        f["actions"] = rng.uniform(-1, 1, (n, 3)).astype(np.float32)
-        f["rewards"] = rng.normal(1, 0.5, n).astype(np.float32)
-        f["terminals"] = np.zeros(n, dtype=bool)
-        f["timeouts"] = timeouts
 
 
 def api(base: str, path: str, **params: str) -> Any:
