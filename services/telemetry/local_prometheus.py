@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import shutil
+import socket
 import subprocess
 import time
 import urllib.error
@@ -105,14 +106,20 @@ def start_local_prometheus(
     its config and TSDB under ``data_dir``; return once it is ready. Its log goes to
     ``data_dir/prometheus.log``. Stop it with ``stop_local_prometheus``.
 
-    Raises FileNotFoundError (with what to install) if the binary is missing, RuntimeError if it
-    does not come up (the log's tail is in the message)."""
+    Raises FileNotFoundError (with what to install) if the binary is missing, OSError if the port
+    is taken, RuntimeError if it does not come up (the log's tail is in the message)."""
     exe = shutil.which(binary)
     if exe is None:
         raise FileNotFoundError(
             f"{binary}: not found on PATH; install Prometheus (Debian/Ubuntu: apt-get install prometheus) "
             "or run the Docker stack (docker compose up)"
         )
+    with socket.socket() as probe:  # a port in use would be answered by whoever holds it
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as Prometheus binds
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError as exc:
+            raise OSError(f"port {port} on 127.0.0.1 is in use ({exc.strerror}); pick another one") from None
     data_dir = Path(data_dir)
     data_dir.mkdir(parents=True, exist_ok=True)
     config = render_local_config(config_path, targets if targets is not None else local_targets(9101, 9102),
