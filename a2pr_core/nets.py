@@ -6,10 +6,32 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
-def mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
+class MLP(nn.Sequential):
+    """Linear-ReLU stack, laid out as ``nn.Sequential(Linear, ReLU, ..., Linear)`` (its state-dict
+    keys ``0.weight``, ``2.weight``, ... are part of the checkpoint format).
+
+    The forward pass calls ``F.linear`` and an in-place ReLU directly instead of each submodule:
+    the same arithmetic, without a module call and a fresh activation tensor per layer.
+    """
+
+    def __init__(self, *layers: nn.Module) -> None:
+        super().__init__(*layers)
+        self._linears = [m for m in self if isinstance(m, nn.Linear)]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        last = len(self._linears) - 1
+        for i, layer in enumerate(self._linears):
+            x = F.linear(x, layer.weight, layer.bias)
+            if i < last:
+                x = torch.relu_(x)
+        return x
+
+
+def mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> MLP:
     """Linear-ReLU stack: in -> hidden[0] -> ... -> hidden[-1] -> out (no output activation)."""
     layers: list[nn.Module] = []
     prev = in_dim
@@ -17,7 +39,7 @@ def mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
         layers += [nn.Linear(prev, width), nn.ReLU()]
         prev = width
     layers.append(nn.Linear(prev, out_dim))
-    return nn.Sequential(*layers)
+    return MLP(*layers)
 
 
 @dataclass(frozen=True)
@@ -98,7 +120,7 @@ class VAE(nn.Module):
         self, obs: torch.Tensor, act: torch.Tensor, eps: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Reconstruct ``act``: returns (recon, mean, std) with ``z = mean + std * eps``."""
-        h = torch.relu(self.encoder(torch.cat([obs, act], dim=1)))
+        h = torch.relu_(self.encoder(torch.cat([obs, act], dim=1)))
         mean = self.mean(h)
         std = self.log_std(h).clamp(-4.0, 15.0).exp()
         return self.decode(obs, mean + std * eps), mean, std

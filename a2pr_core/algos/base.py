@@ -48,10 +48,44 @@ def optimizer_step(optimizer: torch.optim.Optimizer, params: Sequence[torch.Tens
     ``autograd.grad`` computes no gradient for the other networks the loss passes through
     (critics under the actor loss), which the official code computes and throws away.
     """
-    grads = torch.autograd.grad(loss, params)
+    apply_gradients(optimizer, params, torch.autograd.grad(loss, params))
+
+
+def apply_gradients(optimizer: torch.optim.Optimizer, params: Sequence[torch.Tensor], grads: Sequence[torch.Tensor]) -> None:
+    """``optimizer.step()`` with ``grads`` as the gradients of ``params`` (its only group).
+
+    For a fused Adam whose state exists, this is the kernel ``Adam.step`` ends in
+    (``torch._fused_adam_`` after incrementing the step counters), called directly: the same
+    update without ``Adam.step``'s per-call Python bookkeeping (~0.3 ms a call on a CPU). Any
+    other optimizer, and the first step (which creates the state), go through ``step()``.
+    """
+    group = optimizer.param_groups[0]
+    state = optimizer.state
+    if (
+        isinstance(optimizer, torch.optim.Adam)
+        and group.get("fused")
+        and len(optimizer.param_groups) == 1
+        and not group["amsgrad"]
+        and not group["maximize"]
+        and not group.get("decoupled_weight_decay", False)
+        and not isinstance(group["lr"], torch.Tensor)
+        and all(p in state for p in params)
+    ):
+        states = [state[p] for p in params]
+        steps = [st["step"] for st in states]
+        torch._foreach_add_(steps, 1)
+        beta1, beta2 = group["betas"]
+        torch._fused_adam_(
+            list(params), list(grads), [st["exp_avg"] for st in states], [st["exp_avg_sq"] for st in states], [],
+            steps, amsgrad=False, lr=group["lr"], beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"],
+            eps=group["eps"], maximize=False, grad_scale=None, found_inf=None,
+        )
+        return
     for p, g in zip(params, grads):
         p.grad = g
     optimizer.step()
+    for p in params:
+        p.grad = None
 
 
 class Algorithm:
@@ -81,14 +115,16 @@ class Algorithm:
     # -- construction helpers -------------------------------------------------------------
     def _install(self, networks: dict[str, nn.Module], lrs: dict[str, float]) -> None:
         self.networks = {k: m.to(self.device) for k, m in networks.items()}
+        self._params = {k: list(m.parameters()) for k, m in self.networks.items()}
         for name, lr in lrs.items():
-            self.optimizers[name] = make_adam(list(self.networks[name].parameters()), lr, self.device)
+            self.optimizers[name] = make_adam(self._params[name], lr, self.device)
         for name, module in self.networks.items():
             if name.endswith("_target"):
                 module.requires_grad_(False)
 
     def params(self, name: str) -> list[nn.Parameter]:
-        return list(self.networks[name].parameters())
+        """The parameters of network ``name`` (a cached list: loading copies into them in place)."""
+        return self._params[name]
 
     def randn(self, shape: Iterable[int]) -> torch.Tensor:
         return torch.randn(tuple(shape), generator=self.generator, device=self.device)
