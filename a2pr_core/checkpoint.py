@@ -173,8 +173,13 @@ def load_checkpoint(source: str | os.PathLike[str] | bytes, device: str | torch.
         raise CheckpointError(f"{name}: corrupt checkpoint ({exc})") from None
     if _digest(tensors, meta_raw["a2pr"]) != meta_raw.get("sha256"):
         raise CheckpointError(f"{name}: checksum mismatch: the checkpoint was modified or is corrupt")
-    meta = json.loads(meta_raw["a2pr"])
-    version = int(meta.get("format_version", 0))
+    try:
+        meta = json.loads(meta_raw["a2pr"])
+        if not isinstance(meta, dict):
+            raise ValueError(f"expected a JSON object, got {type(meta).__name__}")
+        version = int(meta.get("format_version", 0))
+    except (ValueError, TypeError) as exc:
+        raise CheckpointError(f"{name}: checkpoint metadata is not valid ({exc})") from None
     if version != FORMAT_VERSION:
         log.warning("%s: checkpoint format version %s, this a2pr reads version %s", name, version, FORMAT_VERSION)
     try:
@@ -184,9 +189,11 @@ def load_checkpoint(source: str | os.PathLike[str] | bytes, device: str | torch.
             torch.device(device), int(meta.get("seed", 0)),
         )
         tensors = {k: v.to(algorithm.device) for k, v in tensors.items()}
+        _check_network_shapes(algorithm, tensors)
         algorithm.load_train_state(
             {k: (v.cpu() if k == "rng.generator" else v) for k, v in tensors.items()}, meta["train_state"]
         )
+        _check_optimizer_shapes(algorithm)
         normalizer = ObservationNormalizer(
             tensors["normalizer.mean"].cpu().numpy().astype(np.float32),
             tensors["normalizer.std"].cpu().numpy().astype(np.float32),
@@ -211,6 +218,32 @@ def load_checkpoint(source: str | os.PathLike[str] | bytes, device: str | torch.
         algorithm=algorithm,
         meta=meta,
     )
+
+
+def _check_network_shapes(algorithm: Algorithm, tensors: dict[str, torch.Tensor]) -> None:
+    """Every network tensor of ``algorithm`` present with its shape, and a normalizer of
+    ``obs_dim``: a re-signed file with other shapes is refused instead of half-loaded."""
+    fresh, _ = algorithm.train_state()
+    for key, t in fresh.items():
+        if key.startswith("net.") and (key not in tensors or tuple(tensors[key].shape) != tuple(t.shape)):
+            got = tuple(tensors[key].shape) if key in tensors else "no tensor"
+            raise ValueError(f"tensor {key!r}: expected shape {tuple(t.shape)}, got {got}")
+    for key in ("normalizer.mean", "normalizer.std"):
+        if key not in tensors or tuple(tensors[key].shape) != (algorithm.obs_dim,):
+            got = tuple(tensors[key].shape) if key in tensors else "no tensor"
+            raise ValueError(f"tensor {key!r}: expected shape ({algorithm.obs_dim},), got {got}")
+
+
+def _check_optimizer_shapes(algorithm: Algorithm) -> None:
+    """Optimizer moments shaped like their parameters (``load_state_dict`` does not check)."""
+    for opt_name, opt in algorithm.optimizers.items():
+        for group in opt.param_groups:
+            for p in group["params"]:
+                for key, v in opt.state.get(p, {}).items():
+                    if torch.is_tensor(v) and v.ndim and tuple(v.shape) != tuple(p.shape):
+                        raise ValueError(
+                            f"optimizer {opt_name!r} state {key!r}: expected shape {tuple(p.shape)}, got {tuple(v.shape)}"
+                        )
 
 
 def checkpoint_path(directory: Path, step: int) -> Path:
