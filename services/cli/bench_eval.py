@@ -37,7 +37,7 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mc-states", type=int, default=32, help="Monte-Carlo start states (default: 32)")
     p.add_argument("--actors", type=int, default=2, help="pool size for the multi-actor figure (default: 2)")
     p.add_argument("--raw-steps", type=int, default=20000, help="env steps of the raw MuJoCo measurement")
-    p.add_argument("--repeats", type=int, default=3, help="repeats; the best is reported (default: 3)")
+    p.add_argument("--repeats", type=int, default=5, help="repeats; medians (raw MuJoCo: best) are reported (default: 5)")
     p.add_argument("--no-ray", action="store_true", help="skip the Ray pool figures")
     p.add_argument("--no-service", action="store_true", help="skip the learner-to-evaluator latency")
     p.add_argument("--service-steps", type=int, default=600, help="training steps of the latency run (default: 600)")
@@ -59,69 +59,83 @@ def untrained_checkpoint(env_id: str = "Hopper-v5") -> bytes:
                             env_id=env_id, ref_min_score=-20.272305, ref_max_score=3234.3)
 
 
-def raw_env_rate(env_id: str, steps: int, repeats: int) -> float:
-    """Env steps/s of ``env.step`` with random actions (reset on episode end)."""
+def _clock() -> tuple[float, float]:
+    return time.perf_counter(), time.process_time()
+
+
+def raw_env_rate(env_id: str, steps: int, repeats: int) -> dict[str, float]:
+    """Env steps per wall and per CPU second of ``env.step`` with random actions (reset on
+    episode end), best of ``repeats``."""
     from a2pr_core.envs.tasks import make_env
 
     env = make_env(env_id)
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, (steps, *env.action_space.shape)).astype(np.float32)
-    best = 0.0
+    wall = cpu = float("inf")
     for r in range(repeats):
         env.reset(seed=r)
-        t0 = time.perf_counter()
+        w0, c0 = _clock()
         for a in actions:
             _, _, term, trunc, _ = env.step(a)
             if term or trunc:
                 env.reset()
-        best = max(best, steps / (time.perf_counter() - t0))
+        w1, c1 = _clock()
+        wall, cpu = min(wall, w1 - w0), min(cpu, c1 - c0)
     env.close()
-    return best
+    return {"per_wall_second": steps / wall, "per_cpu_second": steps / cpu}
 
 
 def in_process(data: bytes, episodes: int, mc_states: int, repeats: int) -> dict[str, Any]:
-    """One actor's rates: the plain worker in this process (one torch thread)."""
+    """One actor's rates: the plain worker in this process (one torch thread). Each repeat
+    rolls the episodes out, then replays the same episodes (same seeds, lengths and resets)
+    with random actions and no policy; the ratio of the two is the share of the raw MuJoCo
+    speed the actor keeps. Medians over repeats; wall clock and CPU time (the CPU figure is
+    the one to trust on a machine shared with other jobs)."""
     from a2pr_core.envs.tasks import make_env
     from services.evaluator.actors import EvaluatorWorker, WorkItem
 
     worker = EvaluatorWorker(0)
-    worker.run(WorkItem("bench", 0, "returns", (0,), seed=0), data)  # load + warm up
-    best: dict[str, Any] = {}
+    worker.run(WorkItem("bench", 0, "returns", tuple(range(16)), seed=0), data)  # load + warm up
+    env_id = worker._checkpoint(("bench", 0), data)[0].env_id  # type: ignore[attr-defined]
+    env = make_env(env_id)
+    rows: list[dict[str, float]] = []
     for _ in range(repeats):
+        w0, c0 = _clock()
         r = worker.run(WorkItem("bench", 0, "returns", tuple(range(episodes)), seed=0), data)
-        if not best or r.seconds < best["seconds"]:
-            best = {"seconds": r.seconds, "steps": r.env_steps, "lengths": [e.length for e in r.episodes],
-                    "seeds": [e.seed for e in r.episodes]}
-    # The same episodes (lengths and resets) with random actions and no policy: the env's share.
-    env = make_env(worker._checkpoint(("bench", 0), data)[0].env_id)  # type: ignore[attr-defined]
-    actions = np.random.default_rng(0).uniform(-1, 1, (best["steps"], *env.action_space.shape)).astype(np.float32)
-    env_only = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+        w1, c1 = _clock()
+        actions = np.random.default_rng(0).uniform(-1, 1, (r.env_steps, *env.action_space.shape)).astype(np.float32)
         n = 0
-        for seed, length in zip(best["seeds"], best["lengths"]):
-            env.reset(seed=seed)
-            for _ in range(length):
+        for e in r.episodes:
+            env.reset(seed=e.seed)
+            for _ in range(e.length):
                 env.step(actions[n])
                 n += 1
-        env_only = min(env_only, time.perf_counter() - t0)
+        w2, c2 = _clock()
+        rows.append({"steps": r.env_steps, "wall": w1 - w0, "cpu": c1 - c0, "env_wall": w2 - w1, "env_cpu": c2 - c1})
     env.close()
-    mc_best = float("inf")
-    mc_steps = 0
+    mc = []
     for _ in range(repeats):
         m = worker.run(WorkItem("bench", 0, "value", tuple(range(mc_states)), seed=0), data)
-        if m.seconds < mc_best:
-            mc_best, mc_steps = m.seconds, m.env_steps
+        mc.append((m.seconds, m.cpu_seconds, m.env_steps))
     worker.close()
+
+    def med(key: str) -> float:
+        return float(np.median([row[key] for row in rows]))
+
+    steps = rows[0]["steps"]
     return {
         "episodes": episodes,
-        "mean_episode_length": best["steps"] / episodes,
-        "episodes_per_s": episodes / best["seconds"],
-        "env_steps_per_s": best["steps"] / best["seconds"],
-        "same_episodes_env_only_steps_per_s": best["steps"] / env_only,
-        "mc_seconds_per_state": mc_best / mc_states,
-        "mc_env_steps_per_state": mc_steps / mc_states,
-        "mc_env_steps_per_s": mc_steps / mc_best,
+        "mean_episode_length": steps / episodes,
+        "episodes_per_s": episodes / med("wall"),
+        "env_steps_per_s": steps / med("wall"),
+        "env_steps_per_cpu_s": steps / med("cpu"),
+        "same_episodes_env_only_steps_per_s": steps / med("env_wall"),
+        "same_episodes_env_only_steps_per_cpu_s": steps / med("env_cpu"),
+        "fraction_of_raw_wall": float(np.median([row["env_wall"] / row["wall"] for row in rows])),
+        "fraction_of_raw_cpu": float(np.median([row["env_cpu"] / row["cpu"] for row in rows])),
+        "mc_seconds_per_state": float(np.median([w for w, _, _ in mc])) / mc_states,
+        "mc_cpu_seconds_per_state": float(np.median([c for _, c, _ in mc])) / mc_states,
+        "mc_env_steps_per_state": mc[0][2] / mc_states,
     }
 
 
@@ -135,7 +149,8 @@ def pool_rates(data: bytes, actors: int, episodes: int, mc_states: int, repeats:
         startup = time.perf_counter() - t0
         plan = EvalPlan(episodes=episodes, mc_states=0, seed=0)
         cold = pool.evaluate("bench", data, plan, step=0)
-        warm = min((pool.evaluate("bench", data, plan, step=0) for _ in range(repeats)), key=lambda o: o.seconds)
+        runs = [pool.evaluate("bench", data, plan, step=0) for _ in range(repeats)]
+        warm = sorted(runs, key=lambda o: o.seconds)[len(runs) // 2]  # the median run
         full = pool.evaluate("bench", data, EvalPlan(episodes=10, mc_states=10, noise_sigmas=(1.0,), seed=0), step=1)
         return {
             "actors": actors,
@@ -144,6 +159,10 @@ def pool_rates(data: bytes, actors: int, episodes: int, mc_states: int, repeats:
             "episodes_per_s": warm.episodes / warm.seconds,
             "env_steps_per_s": warm.env_steps / warm.seconds,
             "env_steps_per_s_per_actor": warm.env_steps / warm.seconds / actors,
+            "env_steps_per_actor_cpu_s": warm.env_steps / warm.actor_cpu_seconds if warm.actor_cpu_seconds else None,
+            # CPU the actors got, as a share of one core each for the whole evaluation: below
+            # 1 means other processes took the cores (the speed-up cannot exceed actors x this).
+            "actor_cpu_share": warm.actor_cpu_seconds / (actors * warm.seconds),
             "protocol_checkpoint_seconds": full.seconds,
             "protocol_checkpoint": "10 episodes + 10 Monte-Carlo states + 10 noisy episodes (sigma 1), new checkpoint",
         }
@@ -263,10 +282,9 @@ def cmd_bench_eval(args: argparse.Namespace) -> int:
         "torch_threads": 1,
     }
     raw = raw_env_rate(env_id, args.raw_steps, args.repeats)
-    out["raw_env_steps_per_s"] = raw
+    out["raw_env_steps"] = raw
     one = in_process(data, args.episodes, args.mc_states, args.repeats)
-    one["fraction_of_raw"] = one["env_steps_per_s"] / raw
-    one["fraction_of_same_episodes_env_only"] = one["env_steps_per_s"] / one["same_episodes_env_only_steps_per_s"]
+    one["fraction_of_raw_continuous_cpu"] = one["env_steps_per_cpu_s"] / raw["per_cpu_second"]
     out["actor_in_process"] = one
     print(json.dumps({"progress": "in-process figures done"}), file=sys.stderr, flush=True)
     if not args.no_ray:
@@ -280,6 +298,11 @@ def cmd_bench_eval(args: argparse.Namespace) -> int:
             out["pool"] = pools
             if len(pools) == 2:
                 out["pool_speedup"] = pools[1]["episodes_per_s"] / pools[0]["episodes_per_s"]
+                out["pool_speedup_per_actor_cpu"] = (
+                    pools[1]["env_steps_per_actor_cpu_s"] * args.actors / pools[0]["env_steps_per_actor_cpu_s"]
+                    if pools[0]["env_steps_per_actor_cpu_s"] and pools[1]["env_steps_per_actor_cpu_s"] else None
+                )
+            out["load_average"] = os.getloadavg()
             if not args.no_service:
                 out["service"] = [service_latency(n, args.service_steps) for n in sorted({1, args.actors})]
         finally:

@@ -74,6 +74,8 @@ class ItemResult:
     seconds: float = 0.0
     worker_index: int = -1
     load_seconds: float = 0.0
+    # CPU seconds of the worker's process for the rollouts (wall ``seconds`` minus waiting for a core).
+    cpu_seconds: float = 0.0
     info: dict[str, str] = field(default_factory=dict)
 
 
@@ -101,12 +103,21 @@ class EvaluatorWorker:
         self._cache: OrderedDict[tuple[str, int], object] = OrderedDict()
         self._envs = EnvPool()
         self.items_done = 0
-        # Warm up now rather than on the first item: the first checkpoint load in a process
-        # pays for torch's lazy imports (about a second).
+        self._warm_up()
+
+    @staticmethod
+    def _warm_up() -> None:
+        """Pay for torch's lazy imports now rather than on the first checkpoint: loading one
+        builds the algorithm with its optimizers, and the first ``torch.optim.Adam`` of a
+        process imports torch's compiler stack (1-7 s on a busy 2-core machine)."""
+        import torch
+
         from a2pr_core.checkpoint import load_checkpoint  # noqa: F401
 
+        layer = torch.nn.Linear(4, 4)
+        torch.optim.Adam(layer.parameters(), lr=1e-3)
         with torch.no_grad():
-            torch.nn.Linear(4, 4)(torch.zeros(8, 4))
+            layer(torch.zeros(8, 4))
 
     def describe(self) -> dict[str, int | str]:
         """Identity of this worker (index and process), e.g. to check that a pool is up."""
@@ -135,7 +146,7 @@ class EvaluatorWorker:
         ckpt, load_seconds = self._checkpoint(item.key, checkpoint)
         policy = ckpt.policy  # type: ignore[attr-defined]
         env_id = ckpt.env_id  # type: ignore[attr-defined]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         episodes: tuple[EpisodeResult, ...] = ()
         samples: tuple[ValueSample, ...] = ()
         if item.kind == VALUE:
@@ -164,6 +175,7 @@ class EvaluatorWorker:
         return ItemResult(
             item=item, episodes=episodes, samples=samples, env_steps=steps,
             seconds=time.perf_counter() - t0, worker_index=self.worker_index, load_seconds=load_seconds,
+            cpu_seconds=time.process_time() - c0,
         )
 
     def close(self) -> None:

@@ -130,6 +130,9 @@ class CheckpointEvaluation:
     errors: int = 0
     retries: int = 0
     actors_replaced: int = 0
+    # Rollout seconds summed over items: wall clock and CPU inside the actors.
+    actor_seconds: float = 0.0
+    actor_cpu_seconds: float = 0.0
     # Seconds of actor work per kind (wall clock inside the actors).
     kind_seconds: dict[tuple[str, float], float] = field(default_factory=dict)
 
@@ -267,6 +270,8 @@ class EvaluatorPool:
                         done.append(result)
                         out.episodes += len(result.episodes) + len(result.samples)
                         out.env_steps += result.env_steps
+                        out.actor_seconds += result.seconds
+                        out.actor_cpu_seconds += result.cpu_seconds
                         k = (item.kind, item.noise_sigma)
                         out.kind_seconds[k] = out.kind_seconds.get(k, 0.0) + result.seconds + result.load_seconds
                     idle.append(index)
