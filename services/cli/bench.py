@@ -33,6 +33,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     from services.cli.bench_eval import add_eval_parser
 
     add_eval_parser(sub)
+    from services.cli.bench_load import add_load_parser
+
+    add_load_parser(sub)
     parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
 
 
