@@ -63,6 +63,9 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
         except BaseException as exc:  # surfaced by the fixture below
             ready["error"] = exc
 
+    # Ray's GCS may take more than its default 20 s to come up on a loaded 2-core machine.
+    patch = pytest.MonkeyPatch()
+    patch.setenv("RAY_gcs_server_port_wait_time_s", "120")
     thread = threading.Thread(target=evaluator, name="test-evaluator", daemon=True)
     thread.start()
     prom = None
@@ -82,7 +85,9 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
         )
         spec = TrainingSpec(
             algorithm="a2pr", task=TASK, dataset="tiny-hopper.hdf5", steps=300, seed=0,
-            overrides={"batch_size": 32}, checkpoint_every=50, eval_every=50, log_every=25,
+            # A checkpoint every 10 steps: the evaluator falls behind and skips some, so the
+            # skipped-checkpoint panel has data too (its counters appear on the first skip).
+            overrides={"batch_size": 32}, checkpoint_every=10, eval_every=10, log_every=25,
             eval_episodes=2, mc_states=2, noise_sigmas=(0.1,),
         )
         with LearnerClient(learner.address) as client:
@@ -107,6 +112,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
         learner.stop()
         if started_ray and ray.is_initialized():
             ray.shutdown()
+        patch.undo()
 
 
 def finite_values(result: list[dict[str, Any]]) -> list[float]:

@@ -108,6 +108,7 @@ class Stack:
         for k in [k for k in env if k.startswith("RAY_AUTH")]:
             del env[k]
         env.update({k: str(v) for k, v in self.services[service].get("environment", {}).items()})
+        env["RAY_gcs_server_port_wait_time_s"] = "120"  # a loaded 2-core machine is slower than Ray's 20 s
         home = self.tmp / "home" / service
         home.mkdir(parents=True, exist_ok=True)
         env["HOME"] = str(home)
