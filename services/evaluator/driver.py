@@ -313,19 +313,28 @@ class EvaluatorDriver:
         if follow.dataset_states is None:
             follow.dataset_states = False
             name = str(cfg.get("dataset") or "") or str(meta.get("task", ""))
-            try:
-                from a2pr_core.data import load_dataset
+            from a2pr_core.data import load_dataset
 
-                data_dir = Path(self.data_dir) if self.data_dir is not None else None
-                data = load_dataset(name, data_dir=data_dir, make_missing=False)
+            data_dir = Path(self.data_dir) if self.data_dir is not None else None
+            # The learner's path, else the same file name under our --data-dir (another machine
+            # or container mounts the learner's datasets elsewhere).
+            candidates = [name] + ([str(data_dir / Path(name).name)] if data_dir is not None and name else [])
+            errors = []
+            for candidate in candidates:
+                try:
+                    data = load_dataset(candidate, data_dir=data_dir, make_missing=False)
+                except Exception as exc:
+                    errors.append(f"{candidate}: {exc}")
+                    continue
                 if data.qpos is not None and data.qvel is not None:
                     follow.dataset_states = (data.qpos, data.qvel)
                 else:
                     log.warning("run %s: dataset %s has no qpos/qvel; value estimates use initial states only",
-                                follow.run_id, name)
-            except Exception as exc:
-                log.warning("run %s: dataset %s not available here (%s); value estimates use initial states only",
-                            follow.run_id, name, exc)
+                                follow.run_id, candidate)
+                break
+            else:
+                log.warning("run %s: dataset not available here (%s); value estimates use initial states only",
+                            follow.run_id, "; ".join(errors))
         if not follow.dataset_states:
             return None
         qpos, qvel = follow.dataset_states
