@@ -30,7 +30,7 @@ EVAL_SEED_OFFSET = 100
 # Environments stepped side by side.
 DEFAULT_BATCH = 16
 # Rows of every policy / critic forward during evaluation (the batch-shape invariance above).
-FORWARD_ROWS = 16
+FORWARD_ROWS = 8
 
 
 class Actor(Protocol):
