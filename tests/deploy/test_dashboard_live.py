@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import tempfile
 import threading
 import time
@@ -113,6 +114,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
         if started_ray and ray.is_initialized():
             ray.shutdown()
         patch.undo()
+        shutil.rmtree(ray_tmp, ignore_errors=True)
 
 
 def finite_values(result: list[dict[str, Any]]) -> list[float]:

@@ -16,6 +16,7 @@ import json
 import os
 import re
 import secrets
+import shutil
 import signal
 import subprocess
 import sys
@@ -180,6 +181,8 @@ def stack(tmp_path: Path) -> Iterator[Stack]:
         while any(_group_alive(p.pid) for p in s.processes.values()) and time.monotonic() < deadline:
             time.sleep(0.5)
         alive = [name for name, p in s.processes.items() if _group_alive(p.pid)]
+        if not alive:
+            shutil.rmtree(s.ray_tmp, ignore_errors=True)
         assert not alive, f"processes left in the groups of {alive}"
 
 
