@@ -1,12 +1,25 @@
 """Losses and targets as pure functions of tensors (no optimizer, no module state).
 
 Shapes: batch-first; rewards, dones, Q and V values are ``(B, 1)``; actions ``(B, act_dim)``.
+Every function also takes a leading seed dimension (``(S, B, 1)``, ``(S, B, act_dim)``, as the
+stacked seeds of ``a2pr_core.stacked`` pass): means are taken over each seed's batch
+(``batch_mean``), so a loss is then one value per seed.
 """
 
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
+
+
+def batch_mean(x: torch.Tensor) -> torch.Tensor:
+    """Mean over the batch and feature dimensions (the last two): a scalar for ``(B, D)``, one
+    value per seed for ``(S, B, D)``."""
+    return x.mean(dim=(-2, -1))
+
+
+def mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """``mean((pred - target)^2)`` over each batch."""
+    return batch_mean((pred - target).square())
 
 
 def smoothed_target_action(
@@ -30,7 +43,7 @@ def td_target(reward: torch.Tensor, done: torch.Tensor, gamma: float, next_value
 
 def twin_critic_loss(q1: torch.Tensor, q2: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """``MSE(Q1, y) + MSE(Q2, y)``."""
-    return F.mse_loss(q1, target) + F.mse_loss(q2, target)
+    return mse(q1, target) + mse(q2, target)
 
 
 def a2pr_value_target(
@@ -63,14 +76,14 @@ def vae_loss(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``mean(f (recon - a)^2) + 0.5 * KL(N(mean, std) || N(0, 1))``, KL averaged over all samples
     and latent dims (as the official code). Returns (total, recon_term, kl_term)."""
-    recon_term = (weights * (recon - action).square()).mean()
-    kl = -0.5 * (1.0 + torch.log(std.square()) - mean.square() - std.square()).mean()
+    recon_term = batch_mean(weights * (recon - action).square())
+    kl = -0.5 * batch_mean(1.0 + torch.log(std.square()) - mean.square() - std.square())
     return recon_term + 0.5 * kl, recon_term, kl
 
 
 def q_normalizer(alpha: float, q_pi: torch.Tensor) -> torch.Tensor:
     """``lambda = alpha / mean(|Q(s, pi(s))|)``, detached (TD3+BC's normalization)."""
-    return alpha / q_pi.abs().mean().detach()
+    return alpha / batch_mean(q_pi.abs()).detach()
 
 
 def official_constraint(
@@ -124,14 +137,14 @@ def regularized_actor_loss(
     lmbda: torch.Tensor, q_pi: torch.Tensor, pi: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | float
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``-lambda mean(Q(s, pi)) + mean(weight (pi - target)^2)``. Returns (total, constraint term)."""
-    constraint = (weight * (pi - target).square()).mean()
-    return -lmbda * q_pi.mean() + constraint, constraint
+    constraint = batch_mean(weight * (pi - target).square())
+    return -lmbda * batch_mean(q_pi) + constraint, constraint
 
 
 def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
     """IQL's asymmetric L2: ``mean(|tau - 1(u < 0)| u^2)`` with ``u = Q - V``."""
     weight = torch.where(diff < 0, 1.0 - expectile, expectile)
-    return (weight * diff.square()).mean()
+    return batch_mean(weight * diff.square())
 
 
 def awr_actor_loss(
@@ -140,4 +153,4 @@ def awr_actor_loss(
     """IQL's advantage-weighted regression on a deterministic actor:
     ``mean(min(exp(beta A), max_weight) * sum((pi - a)^2))``. Returns (loss, weights)."""
     weights = torch.exp(beta * advantage.detach()).clamp(max=max_weight)
-    return (weights * (pi - action).square().sum(dim=1, keepdim=True)).mean(), weights
+    return batch_mean(weights * (pi - action).square().sum(dim=-1, keepdim=True)), weights

@@ -9,7 +9,6 @@ the official code does (its ``value`` tensor is computed before ``value_optimize
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 
 from a2pr_core import losses
 from a2pr_core.algos.base import Metrics, optimizer_step, seeded_init
@@ -59,20 +58,20 @@ class A2PR(TD3Family):
             else:
                 q1, q2 = self.critic(s, a)
                 y_v = torch.minimum(q1, q2)
-        value_loss = F.mse_loss(v, y_v)
+        value_loss = losses.mse(v, y_v)
         optimizer_step(self.optimizers["value"], self.params("value"), value_loss)
         v_old = v.detach()
         metrics["value_loss"] = value_loss.detach()
 
         with torch.no_grad():
             adv_data = self.critic.q1_value(s, a) - v_old
-        metrics["positive_adv_frac"] = (adv_data > cfg.advantage_threshold).float().mean()
+        metrics["positive_adv_frac"] = losses.batch_mean((adv_data > cfg.advantage_threshold).float())
 
         # 3. EPBL: the advantage-weighted VAE.
         if cfg.use_epbl:
             vae = self.networks["vae"]
             f = losses.vae_sample_weights(adv_data, cfg.w1, cfg.advantage_threshold, cfg.advantage_weighted_vae)
-            recon, mean, std = vae(s, a, self._latent_noise(len(s)))
+            recon, mean, std = vae(s, a, self._latent_noise(s.shape[-2]))
             vae_loss, recon_term, kl = losses.vae_loss(recon, a, mean, std, f)
             optimizer_step(self.optimizers["vae"], self.params("vae"), vae_loss)
             metrics.update(vae_loss=vae_loss.detach(), vae_recon_loss=recon_term.detach(), vae_kl=kl.detach())
@@ -100,7 +99,7 @@ class A2PR(TD3Family):
                 weight = torch.full_like(adv_data, cfg.w2)
         elif cfg.variant == "official":
             # The policy's action through encoder and decoder, not detached (official code).
-            a_vae, _, _ = self.networks["vae"](s, pi, self._latent_noise(len(s)))
+            a_vae, _, _ = self.networks["vae"](s, pi, self._latent_noise(s.shape[-2]))
             with torch.no_grad():
                 adv_vae = self.critic.q1_value(s, a_vae) - v_old
             target, weight, chose_vae = losses.official_constraint(
@@ -108,7 +107,7 @@ class A2PR(TD3Family):
             )
         else:
             with torch.no_grad():
-                z = self._latent_noise(len(s)).clamp(-0.5, 0.5)
+                z = self._latent_noise(s.shape[-2]).clamp(-0.5, 0.5)
                 a_hat = self.networks["vae"].decode(s, z)
                 adv_hat = self.critic.q1_value(s, a_hat) - v_old
             target, chose_vae = losses.paper_constraint(
@@ -121,7 +120,7 @@ class A2PR(TD3Family):
             "actor_loss": actor_loss.detach(),
             "bc_loss": constraint.detach(),
             "lmbda": lmbda,
-            "q_pi_mean": q_pi.detach().mean(),
-            "vae_choice_frac": chose_vae.float().mean(),
-            "constraint_weight_mean": weight.detach().mean(),
+            "q_pi_mean": losses.batch_mean(q_pi.detach()),
+            "vae_choice_frac": losses.batch_mean(chose_vae.float()),
+            "constraint_weight_mean": losses.batch_mean(weight.detach()),
         }

@@ -48,6 +48,8 @@ def optimizer_step(optimizer: torch.optim.Optimizer, params: Sequence[torch.Tens
     ``autograd.grad`` computes no gradient for the other networks the loss passes through
     (critics under the actor loss), which the official code computes and throws away.
     """
+    if loss.dim():
+        loss = loss.sum()  # stacked seeds: one loss per seed, each seed's gradient is its own
     apply_gradients(optimizer, params, torch.autograd.grad(loss, params))
 
 

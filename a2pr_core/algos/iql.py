@@ -5,7 +5,6 @@ from __future__ import annotations
 import copy
 
 import torch
-import torch.nn.functional as F
 
 from a2pr_core import losses
 from a2pr_core.algos.base import Algorithm, Metrics, optimizer_step, seeded_init, soft_update
@@ -52,7 +51,7 @@ class IQL(Algorithm):
         # Q: one-step TD onto V(s').
         y = losses.td_target(batch.rewards, batch.dones, cfg.gamma, next_v)
         q1, q2 = self.critic(s, a)
-        critic_loss = (F.mse_loss(q1, y) + F.mse_loss(q2, y)) / 2
+        critic_loss = (losses.mse(q1, y) + losses.mse(q2, y)) / 2
         optimizer_step(self.optimizers["critic"], self.params("critic"), critic_loss)
         soft_update(self.networks["critic_target"], self.critic, cfg.tau)
         # Actor: advantage-weighted regression.
@@ -63,7 +62,7 @@ class IQL(Algorithm):
             "critic_loss": critic_loss.detach(),
             "value_loss": value_loss.detach(),
             "actor_loss": actor_loss.detach(),
-            "q_data_mean": q1.detach().mean(),
-            "positive_adv_frac": (adv.detach() > 0).float().mean(),
-            "awr_weight_mean": weights.mean(),
+            "q_data_mean": losses.batch_mean(q1.detach()),
+            "positive_adv_frac": losses.batch_mean((adv.detach() > 0).float()),
+            "awr_weight_mean": losses.batch_mean(weights),
         }

@@ -31,7 +31,7 @@ class TD3Family(Algorithm):
         """TD3 critic update. Returns (TD target y, the smoothed next action a', metrics)."""
         cfg = self.config
         with torch.no_grad():
-            noise = self.randn(batch.actions.shape) * (cfg.policy_noise * self.max_action)
+            noise = self.randn(batch.actions.shape[-2:]) * (cfg.policy_noise * self.max_action)
             next_action = losses.smoothed_target_action(
                 self.networks["actor_target"](batch.next_observations),
                 noise,
@@ -43,7 +43,7 @@ class TD3Family(Algorithm):
         q1, q2 = self.critic(batch.observations, batch.actions)
         critic_loss = losses.twin_critic_loss(q1, q2, y)
         optimizer_step(self.optimizers["critic"], self.params("critic"), critic_loss)
-        return y, next_action, {"critic_loss": critic_loss.detach(), "q_data_mean": q1.detach().mean()}
+        return y, next_action, {"critic_loss": critic_loss.detach(), "q_data_mean": losses.batch_mean(q1.detach())}
 
     def soft_update_targets(self) -> None:
         soft_update(self.networks["critic_target"], self.critic, self.config.tau)
@@ -73,6 +73,7 @@ class TD3BC(TD3Family):
             optimizer_step(self.optimizers["actor"], self.params("actor"), actor_loss)
             self.soft_update_targets()
             metrics.update(
-                actor_loss=actor_loss.detach(), bc_loss=bc.detach(), lmbda=lmbda, q_pi_mean=q_pi.detach().mean()
+                actor_loss=actor_loss.detach(), bc_loss=bc.detach(), lmbda=lmbda,
+                q_pi_mean=losses.batch_mean(q_pi.detach()),
             )
         return metrics

@@ -30,6 +30,16 @@ def _sigmas(text: str) -> list[float]:
         raise argparse.ArgumentTypeError(f"--noise-sigmas expects numbers separated by commas, got {text!r}") from None
 
 
+def _seed_list(text: str) -> list[int]:
+    try:
+        seeds = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seeds expects integers separated by commas, got {text!r}") from None
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise argparse.ArgumentTypeError(f"--seeds expects distinct non-negative integers, got {text!r}")
+    return seeds
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "train",
@@ -46,6 +56,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data-dir", type=Path, default=None, help="dataset directory (default: $A2PR_DATA_DIR or ~/.cache/a2pr/datasets)")
     p.add_argument("--steps", type=int, default=1_000_000, help="gradient steps (default: 1000000)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", type=_seed_list, default=None, metavar="0,1,2",
+                   help="train these seeds together in one process (stacked parameters); seed N "
+                   "writes to <out>-sN (default out: runs/<algo>-<task>)")
     p.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:N")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default: 1; see README 'Threads')")
     p.add_argument("--eval-every", type=int, default=5000, help="evaluate every N steps (default: 5000)")
@@ -89,6 +102,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"a2pr train: {exc}", file=sys.stderr)
         return 2
+    if args.seeds:
+        return _train_seeds(args, cfg)
     out = args.out or Path("runs") / f"{cfg.algo}-{parse_task(cfg.task).name}-s{cfg.seed}"
     try:
         dataset = load_dataset(cfg.dataset_name, data_dir=args.data_dir, size=args.dataset_size, seed=0)
@@ -98,7 +113,33 @@ def cmd_train(args: argparse.Namespace) -> int:
         return 2
     print(f"training {cfg.algo} on {dataset.metadata.get('source', cfg.dataset_name)} "
           f"({len(dataset)} transitions), env {trainer.env_id}, output {out}")
-    result = trainer.run()
+    _report(trainer.run(), out)
+    return 0
+
+
+def _train_seeds(args: argparse.Namespace, cfg: TrainConfig) -> int:
+    """``--seeds``: one process, stacked parameters, one ordinary run directory per seed."""
+    from a2pr_core.data import DatasetError, DatasetNotFound, load_dataset
+    from a2pr_core.envs.tasks import parse_task
+    from a2pr_core.multiseed import MultiSeedTrainer
+
+    base = args.out or Path("runs") / f"{cfg.algo}-{parse_task(cfg.task).name}"
+    outs = [Path(f"{base}-s{seed}") for seed in args.seeds]
+    try:
+        dataset = load_dataset(cfg.dataset_name, data_dir=args.data_dir, size=args.dataset_size, seed=0)
+        trainer = MultiSeedTrainer(cfg, args.seeds, dataset, outs, progress=not args.no_progress)
+    except (DatasetError, DatasetNotFound, ValueError) as exc:
+        print(f"a2pr train: {exc}", file=sys.stderr)
+        return 2
+    print(f"training {cfg.algo} seeds {args.seeds} stacked on {dataset.metadata.get('source', cfg.dataset_name)} "
+          f"({len(dataset)} transitions), env {trainer.trainers[0].env_id}, outputs {', '.join(map(str, outs))}")
+    for seed, result, out in zip(args.seeds, trainer.run(), outs):
+        print(f"seed {seed}:")
+        _report(result, out)
+    return 0
+
+
+def _report(result: Any, out: Path) -> None:
     scores = result.score_history()
     if scores:
         last = [s for _, s in scores[-10:]]
@@ -114,7 +155,6 @@ def cmd_train(args: argparse.Namespace) -> int:
               f"(error {m['value_error_mean']:+.2f})")
     print(f"checkpoint: {result.checkpoint}")
     print(f"metrics: {out / 'metrics.jsonl'}, evaluations: {out / 'evals.jsonl'}")
-    return 0
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
