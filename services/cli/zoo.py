@@ -23,6 +23,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     finalize = sub.add_parser("finalize", help="re-pick expert/medium from ENV's saved snapshots")
     finalize.add_argument("env")
+    finalize.add_argument("--episodes", type=int, default=100, help="evaluation episodes per candidate")
+    finalize.add_argument("--candidates", type=int, default=3,
+                          help="snapshots re-evaluated for expert and for medium (default: 3)")
     finalize.set_defaults(func=_finalize)
 
     ls = sub.add_parser("list", help="the zoo's policies and their returns")
@@ -57,7 +60,7 @@ def _finalize(args: argparse.Namespace) -> int:
     from a2pr_core.data.factory import zoo
 
     try:
-        zoo.finalize(args.env)
+        zoo.finalize(args.env, episodes=args.episodes, candidates=args.candidates)
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

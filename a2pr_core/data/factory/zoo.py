@@ -257,7 +257,8 @@ def finalize(env: str, *, episodes: int = 100, candidates: int = 3, out_root: Pa
         "snapshot_every": state["snapshot_every"],
         "commands": state["commands"],
         "evaluation": f"deterministic actor (tanh of the mean), {episodes} episodes; "
-                      f"snapshots: {snaps[0]['eval_episodes']} episodes",
+                      f"snapshots: {snaps[0]['eval_episodes']} episodes; expert and medium picked "
+                      f"among {candidates} re-evaluated candidates each",
         "random": {"return_mean": float(random_returns.mean()), "return_std": float(random_returns.std()),
                    "episodes": episodes},
         "expert": {"step": expert.step, "file": expert.file, "return_mean": expert.mean,
