@@ -42,6 +42,8 @@ log = logging.getLogger(__name__)
 ACTIVE_STATES = (RunState.PENDING, RunState.RUNNING)
 BACKOFF_MIN_S = 0.5
 BACKOFF_MAX_S = 10.0
+# Results and skipped steps per ReportEvaluation call (the learner takes up to 1,000 results).
+REPORT_BATCH = 500
 
 
 class LearnerAPI(Protocol):
@@ -181,21 +183,34 @@ class EvaluatorDriver:
         self.metrics.followed_runs.set(sum(1 for f in self.follows.values() if f.thread and f.thread.is_alive()))
 
     @staticmethod
-    def _needs_final(run: RunInfo) -> bool:
+    def _expected_kinds(run: RunInfo) -> set[tuple[str, float]]:
+        """(kind, sigma_key) the protocol asks of each checkpoint of ``run`` (from its config)."""
+        cfg = run.train_config
+        want: set[tuple[str, float]] = set()
+        if cfg.get("eval_episodes", 10):
+            want.add(("returns", 0.0))
+            want |= {("noisy", sigma_key(EvalKind.NOISY, s)) for s in cfg.get("noise_sigmas", ()) if s > 0}
+        if cfg.get("mc_states", 10) or cfg.get("mc_dataset_states", 0):
+            want.add(("value", 0.0))
+        return want
+
+    def _needs_final(self, run: RunInfo) -> bool:
         if run.last_checkpoint_step < 0:
             return False
         latest = {(r.kind.value, sigma_key(r.kind, r.noise_sigma)): r.step for r in run.latest_evaluations}
-        want = [("returns", 0.0)] if run.train_config.get("eval_episodes", 10) else []
-        want += [("noisy", sigma_key(EvalKind.NOISY, s)) for s in run.train_config.get("noise_sigmas", ()) if want and s > 0]
-        if run.train_config.get("mc_states", 10) or run.train_config.get("mc_dataset_states", 0):
-            want.append(("value", 0.0))
-        return any(latest.get(k, -1) < run.last_checkpoint_step for k in want)
+        return any(latest.get(k, -1) < run.last_checkpoint_step for k in self._expected_kinds(run))
 
     def _follow(self, run: RunInfo, follow: RunFollow | None) -> None:
         if follow is None:
             follow = RunFollow(run.run_id, run.spec.algorithm, run.spec.task)
             follow.recorded = self._recorded(run.run_id)
-            done_steps = [s for s, _, _ in follow.recorded]
+            want = self._expected_kinds(run)
+            by_step: dict[int, set[tuple[str, float]]] = {}
+            for step, kind, sigma in follow.recorded:
+                by_step.setdefault(step, set()).add((kind, sigma))
+            # Resume after the newest checkpoint with every kind recorded (a partly evaluated
+            # one is streamed again and only its missing kinds are evaluated).
+            done_steps = [step for step, kinds in by_step.items() if want <= kinds]
             follow.next_step = max(done_steps) + 1 if done_steps else 0
             self.follows[run.run_id] = follow
         follow.stream_done = False
@@ -357,6 +372,7 @@ class EvaluatorDriver:
             dataset_states=self._dataset_states(follow, meta, blob.step) if "value" in kinds else None,
             seed=base.seed,
             max_steps=self.max_steps,
+            returns="returns" in kinds,
         )
         labels = follow.labels
         try:
@@ -379,7 +395,7 @@ class EvaluatorDriver:
         written_at = blob.info.written_at if blob.info is not None and blob.info.written_at else waiting.received_at
         results = []
         for report in out.reports:
-            if report.kind == "noisy" and (report.kind, report.noise_sigma) not in missing:
+            if (report.kind, report.noise_sigma) not in missing:
                 continue
             count = report.metrics.get("states" if report.kind == "value" else "episodes", 0.0)
             self.metrics.episodes.labels(*labels, report.kind, sigma_label(report.kind, report.noise_sigma)).inc(count)
@@ -399,8 +415,8 @@ class EvaluatorDriver:
             return
         for follow in list(self.follows.values()):
             with self._cond:
-                results = list(follow.unreported)
-                skipped = list(follow.skipped)
+                results = list(follow.unreported[:REPORT_BATCH])
+                skipped = list(follow.skipped[:REPORT_BATCH])
             if not results and not skipped:
                 continue
             try:
@@ -408,6 +424,17 @@ class EvaluatorDriver:
                     follow.run_id, [r for r, _ in results], skipped_steps=skipped, evaluator=self.name
                 )
             except Exception as exc:
+                if _grpc_code(exc) in ("INVALID_ARGUMENT", "NOT_FOUND"):
+                    # Retrying cannot help: drop the batch (a learner without the run, or a
+                    # result it refuses), say so, and go on with the rest.
+                    log.error("run %s: the learner refused %d results and %d skipped steps (%s: %s); dropping them",
+                              follow.run_id, len(results), len(skipped), _grpc_code(exc),
+                              getattr(exc, "details", lambda: exc)())
+                    self.metrics.errors.labels(*follow.labels).inc()
+                    with self._cond:
+                        follow.unreported = follow.unreported[len(results):]
+                        follow.skipped = follow.skipped[len(skipped):]
+                    continue
                 self._report_retry_at = now + self._report_backoff
                 log.warning("run %s: reporting %d results failed (%s); retrying in %.1f s", follow.run_id,
                             len(results), _grpc_code(exc) or exc, self._report_backoff)

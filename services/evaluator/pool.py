@@ -76,12 +76,16 @@ class EvalPlan:
     seed: int = 0
     # Cut rollouts after this many steps (tests, benchmarks); None: the env's own limit.
     max_steps: int | None = None
+    # Run the noise-free return episodes (False: only the noisy ones, e.g. when the returns
+    # result is already recorded).
+    returns: bool = True
 
     def kinds(self) -> list[tuple[str, float]]:
         """(kind, sigma) of every report this plan produces."""
         out: list[tuple[str, float]] = []
         if self.episodes:
-            out.append((RETURNS, 0.0))
+            if self.returns:
+                out.append((RETURNS, 0.0))
             out += [(NOISY, float(s)) for s in self.noise_sigmas if s > 0]
         if self.mc_states or self.dataset_states:
             out.append((VALUE, 0.0))
@@ -107,7 +111,8 @@ def plan_items(run_id: str, step: int, plan: EvalPlan, parts: int) -> list[WorkI
     if plan.dataset_states:
         add(VALUE, sorted(plan.dataset_states), states=plan.dataset_states)
     if plan.episodes:
-        add(RETURNS, range(plan.episodes))
+        if plan.returns:
+            add(RETURNS, range(plan.episodes))
         for sigma in plan.noise_sigmas:
             if sigma > 0:
                 add(NOISY, range(plan.episodes), float(sigma))

@@ -45,7 +45,8 @@ class ScriptedLearner:
 
     def run(self) -> RunInfo:
         return RunInfo("run-1", self.state, TrainingSpec("a2pr", "hopper-medium-replay", steps=500),
-                       step=500, total_steps=500, last_checkpoint_step=500)
+                       step=500, total_steps=500, last_checkpoint_step=500,
+                       train_config={"eval_every": 100.0, "eval_episodes": 2.0, "mc_states": 2.0, "noise_sigmas": [0.5]})
 
     def list(self, states: Any = (), page_size: int = 0) -> list[RunInfo]:
         return [self.run()]
@@ -141,6 +142,20 @@ def test_a_restarted_evaluator_does_not_redo_recorded_results(pool, checkpoints)
     assert driver.follows["run-1"].evaluated == []
     assert all(not results for results, _ in again.reports)  # nothing re-evaluated or re-sent
     assert again.stream_calls == [max(evaluated_before) + 1]
+
+
+def test_a_partly_evaluated_checkpoint_gets_only_its_missing_kinds(pool, checkpoints) -> None:
+    first = ScriptedLearner(checkpoints)
+    drive(first, pool, hold=False)
+    kept = [r for r in first.recorded.values() if r.step < 500 or r.kind.value == "returns"]
+    again = ScriptedLearner(checkpoints, recorded=kept)
+    drive(again, pool, hold=False)
+    complete = [st for st in STEPS[:-1] if kinds_at(first, st) == ALL_KINDS]
+    assert again.stream_calls == [max(complete) + 1 if complete else 0]  # after the newest complete one
+    sent = [r for results, _ in again.reports for r in results]
+    assert {r.kind.value for r in sent if r.step == 500} == {"value", "noisy"}  # returns was recorded
+    assert all(r.step not in complete for r in sent)
+    assert kinds_at(again, 500) == ALL_KINDS
 
 
 def test_a_broken_stream_reconnects_after_the_last_step_seen(pool, checkpoints) -> None:
