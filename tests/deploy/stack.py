@@ -156,11 +156,11 @@ def free_port() -> int:
 
 def require_binary(name: str) -> str:
     """The binary's path; skips when it is missing outside CI, fails on CI (CI installs it:
-    deploy/ci/install-prometheus.sh)."""
+    deploy/ci/install-tools.sh)."""
     path = shutil.which(name)
     if path:
         return path
-    msg = f"{name} not on PATH (Debian: apt-get install prometheus; or bash deploy/ci/install-prometheus.sh)"
+    msg = f"{name} not on PATH (Debian: bash deploy/ci/install-tools.sh)"
     if os.environ.get("CI"):
         pytest.fail(msg)
     pytest.skip(msg)

@@ -1,13 +1,17 @@
 """docker-compose.yml without a Docker engine: valid against the Compose Specification's JSON
-schema, every service builds from files in the repository, and every port and volume it names
-is one the code listens on or writes to (commands parsed by the real a2pr and ray parsers)."""
+schema and read the same way by Docker Compose itself (Debian's docker-compose, which needs no
+engine for ``config``), every service builds from files in the repository, and every port and
+volume it names is one the code listens on or writes to (commands parsed by the real a2pr and
+ray parsers)."""
 
 from __future__ import annotations
 
 import copy
 import fnmatch
 import json
+import os
 import re
+import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +22,7 @@ import yaml
 from tests.deploy.stack import (
     COMPOSE_FILE, DOCKERFILE, GPU_OVERRIDE, PROMETHEUS_CONFIG, PROVISIONING, REPO, command_of,
     REQUIRED_ENV, container_ports, dockerfile_copies, dockerignore_patterns, interpolate, load_compose,
-    volume_mounts,
+    require_binary, volume_mounts,
 )
 
 SCHEMA = json.loads((Path(__file__).parent / "compose_spec.json").read_text())
@@ -314,3 +318,38 @@ def test_every_named_volume_is_declared_mounted_and_used(compose: dict[str, Any]
     assert used["datasets"] == {f"learner:{learner.data_dir}", f"ray-head:{evaluator.data_dir}"}
     assert ("datasets", str(evaluator.data_dir), True) in volume_mounts(services["ray-head"])
     assert used["grafana-data"] == {"grafana:/var/lib/grafana"}
+
+
+# -- Docker Compose itself (v1, Debian's docker-compose: reads files without an engine) --------
+
+
+def docker_compose(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    exe = require_binary("docker-compose")
+    clean = {k: v for k, v in os.environ.items() if not k.startswith(("A2PR_", "RAY_", "COMPOSE_"))}
+    return subprocess.run([exe, "--project-directory", str(REPO), "-f", str(COMPOSE_FILE), *args],
+                          env={**clean, **(env or {})}, capture_output=True, text=True, timeout=120, cwd=REPO)
+
+
+def test_docker_compose_reads_the_file_as_the_tests_do() -> None:
+    r = docker_compose("config", env=REQUIRED_ENV)
+    assert r.returncode == 0, r.stderr
+    theirs = yaml.safe_load(r.stdout)
+    ours = load_compose()
+    assert set(theirs["services"]) == set(ours["services"])
+    assert set(theirs["volumes"]) == set(ours["volumes"])
+    for name, svc in ours["services"].items():
+        assert theirs["services"][name].get("command") == svc.get("command"), name
+        if "environment" in svc:
+            assert theirs["services"][name]["environment"] == svc["environment"], name
+
+
+def test_docker_compose_stops_without_the_ray_token_and_merges_the_gpu_override() -> None:
+    r = docker_compose("config", "-q")
+    assert r.returncode != 0 and "set RAY_AUTH_TOKEN in .env" in r.stderr
+    r = subprocess.run([require_binary("docker-compose"), "--project-directory", str(REPO), "-f", str(COMPOSE_FILE),
+                        "-f", str(GPU_OVERRIDE), "config"], env={**os.environ, **REQUIRED_ENV, "A2PR_TORCH_VARIANT": "cuda"},
+                       capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    learner = yaml.safe_load(r.stdout)["services"]["learner"]
+    assert learner["image"] == "a2pr:cuda" and learner["build"]["args"] == {"TORCH_VARIANT": "cuda"}
+    assert learner["deploy"]["resources"]["reservations"]["devices"][0]["driver"] == "nvidia"
