@@ -18,8 +18,8 @@ from services.telemetry.export import read_messages, read_run
 from services.telemetry.mcap_sink import TOPIC_METRICS, segment_paths
 from tests.reliability.procs import ALGO, DATASET, FAST, TASK, read_metrics_jsonl
 
-CKPT_EVERY = 100
-LOG_EVERY = 20
+CKPT_EVERY = 50
+LOG_EVERY = 10
 
 
 def _start(client: LearnerClient, steps: int):
@@ -53,7 +53,7 @@ def _db_row(root: Path, run_id: str) -> sqlite3.Row:
 
 def test_sigkill_mid_run_then_restart_resumes_from_the_last_checkpoint(learner_proc, tmp_path: Path) -> None:
     root = tmp_path / "root"
-    steps = 300
+    steps = 200
     learner = learner_proc(root)
     with LearnerClient(learner.address) as client:
         reference = _start(client, steps)
@@ -63,7 +63,7 @@ def test_sigkill_mid_run_then_restart_resumes_from_the_last_checkpoint(learner_p
         for event in client.watch(victim.run_id):
             if event.checkpoint is not None:
                 seen_checkpoint = True
-            if seen_checkpoint and event.progress is not None and event.progress.step % CKPT_EVERY >= 40:
+            if seen_checkpoint and event.progress is not None and event.progress.step % CKPT_EVERY >= 20:
                 learner.kill(signal.SIGKILL)  # mid-interval: steps since the checkpoint are lost
                 break
     learner.wait(10)

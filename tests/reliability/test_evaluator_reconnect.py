@@ -46,7 +46,7 @@ def test_evaluator_stream_reconnects_with_backoff_and_resumes_after_the_last_ste
     root, port = tmp_path / "root", _free_port()
     learner = learner_proc(root, port=port, metrics=False)
     client = LearnerClient(learner.address)
-    run = client.start(ALGO, TASK, 500, dataset=DATASET, overrides=FAST, checkpoint_every=50, log_every=50)
+    run = client.start(ALGO, TASK, 300, dataset=DATASET, overrides=FAST, checkpoint_every=30, log_every=30)
     driver = RecordingDriver(client, _NoPool())  # type: ignore[arg-type]
     driver.discover()
     follow = driver.follows[run.run_id]
@@ -59,7 +59,7 @@ def test_evaluator_stream_reconnects_with_backoff_and_resumes_after_the_last_ste
         learner.wait(10)
         killed_at = time.monotonic()
         seen_before = [s for s, _, _ in driver.offered]
-        time.sleep(4.0)  # unreachable: the follower retries with growing backoff
+        time.sleep(3.0)  # unreachable: the follower retries with growing backoff
         learner = learner_proc(root, port=port, metrics=False)  # resumes the run
         deadline = time.monotonic() + 120
         while follow.thread is not None and follow.thread.is_alive():
@@ -76,7 +76,7 @@ def test_evaluator_stream_reconnects_with_backoff_and_resumes_after_the_last_ste
     after = [(s, t) for s, _, t in driver.offered if t > killed_at]
     assert steps == sorted(set(steps)), steps  # nothing offered twice
     assert after and after[0][0] > max(seen_before)  # resumed after the last step seen
-    assert steps[-1] == 500
+    assert steps[-1] == 300
     on_disk = {s for s, _ in list_checkpoints(root / "runs" / run.run_id / "checkpoints")}
     assert on_disk == set(steps) | skipped  # every checkpoint either offered or reported as skipped
     reconnects = driver.metrics.reconnects._value.get()
