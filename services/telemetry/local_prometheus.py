@@ -25,8 +25,22 @@ import yaml
 log = logging.getLogger(__name__)
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
+# The checkout's config (an editable install); elsewhere pass the file (``--prometheus-config``).
 DEFAULT_CONFIG = REPO_ROOT / "deploy" / "prometheus" / "prometheus.yml"
 DEFAULT_PORT = 9090
+
+
+def find_config(path: Path | str | None = None) -> Path:
+    """``path`` if given, else the checkout's ``deploy/prometheus/prometheus.yml``, else the one
+    under the working directory; FileNotFoundError naming what was tried."""
+    candidates = [Path(path)] if path is not None else [DEFAULT_CONFIG, Path.cwd() / "deploy" / "prometheus" / "prometheus.yml"]
+    for c in candidates:
+        if c.is_file():
+            return c
+    raise FileNotFoundError(
+        "Prometheus config: none of " + ", ".join(str(c) for c in candidates) + " exists; run from a checkout "
+        "of the repository or pass its deploy/prometheus/prometheus.yml (--prometheus-config)"
+    )
 
 
 def local_targets(learner_metrics_port: int | None, evaluator_metrics_port: int | None) -> dict[str, list[str]]:

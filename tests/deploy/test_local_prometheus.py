@@ -13,13 +13,16 @@ import yaml
 
 from services.cli import prometheus_local
 from services.telemetry.local_prometheus import (
-    DEFAULT_CONFIG, local_targets, render_local_config, start_local_prometheus, stop_local_prometheus,
+    DEFAULT_CONFIG, find_config, local_targets, render_local_config, start_local_prometheus, stop_local_prometheus,
 )
 from tests.deploy.stack import PROMETHEUS_CONFIG, RULES_DIR, free_port, require_binary
 
 
-def test_default_config_is_the_shipped_one() -> None:
-    assert DEFAULT_CONFIG == PROMETHEUS_CONFIG
+def test_default_config_is_the_shipped_one(tmp_path: Path) -> None:
+    assert DEFAULT_CONFIG == PROMETHEUS_CONFIG == find_config()
+    assert find_config(PROMETHEUS_CONFIG) == PROMETHEUS_CONFIG
+    with pytest.raises(FileNotFoundError, match="--prometheus-config"):
+        find_config(tmp_path / "nope.yml")
 
 
 def test_render_rewrites_targets_keeps_jobs_and_makes_rules_absolute() -> None:
