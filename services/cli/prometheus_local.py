@@ -54,3 +54,11 @@ def start(
 def stop(process: subprocess.Popen[bytes] | None) -> None:
     if process is not None:
         stop_local_prometheus(process)
+
+
+def start_for_up(args: argparse.Namespace, server: object) -> subprocess.Popen[bytes] | None:
+    """``a2pr up``'s one call: scrape the learner's real metrics port and the evaluator's
+    configured one (none with ``--no-evaluator`` or a port that is off or picked at random)."""
+    port = getattr(args, "evaluator_metrics_port", -1)
+    evaluator_port = None if getattr(args, "no_evaluator", False) or port <= 0 else port
+    return start(args, server.metrics_url, evaluator_port, server.handler.root_dir)  # type: ignore[attr-defined]
