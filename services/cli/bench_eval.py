@@ -2,7 +2,8 @@
 
 - raw MuJoCo: ``env.step`` with random actions in a tight loop (Hopper-v5), the ceiling;
 - one actor in this process: rollout episodes/s and env steps/s through the shared rollout code
-  (``a2pr_core.evaluation``, the code every actor runs), as a fraction of the raw rate;
+  (``a2pr_core.evaluation``, the code every actor runs), as a fraction of the raw MuJoCo rate on
+  the very same episodes (seeds and actions replayed without the policy) and of the raw loop;
 - Monte-Carlo true Q: seconds and env steps per start state;
 - the Ray pool with 1 and with ``--actors`` actors: episodes/s and env steps/s per checkpoint
   (warm: checkpoint already loaded; and the first, cold one) and the speed-up;
@@ -85,31 +86,48 @@ def raw_env_rate(env_id: str, steps: int, repeats: int) -> dict[str, float]:
     return {"per_wall_second": steps / wall, "per_cpu_second": steps / cpu}
 
 
+def _record_actions(envs: list[Any], log: list[tuple[int | None, list[np.ndarray]]]) -> None:
+    """Make ``envs`` append (reset seed, actions taken) of every episode to ``log``."""
+    for env in envs:
+        current: dict[str, Any] = {}
+
+        def reset(*args: Any, _orig: Any = env.reset, _cur: dict[str, Any] = current, **kw: Any) -> Any:
+            _cur["episode"] = (kw.get("seed"), [])
+            log.append(_cur["episode"])
+            return _orig(*args, **kw)
+
+        def step(action: Any, _orig: Any = env.step, _cur: dict[str, Any] = current) -> Any:
+            _cur["episode"][1].append(np.array(action))
+            return _orig(action)
+
+        env.reset, env.step = reset, step
+
+
 def in_process(data: bytes, episodes: int, mc_states: int, repeats: int) -> dict[str, Any]:
     """One actor's rates: the plain worker in this process (one torch thread). Each repeat
-    rolls the episodes out, then replays the same episodes (same seeds, lengths and resets)
-    with random actions and no policy; the ratio of the two is the share of the raw MuJoCo
-    speed the actor keeps. Medians over repeats; wall clock and CPU time (the CPU figure is
-    the one to trust on a machine shared with other jobs)."""
+    rolls the episodes out, then replays the very same episodes (reset seeds and the actions
+    the policy took) on a bare environment with no policy: the ratio of the two is the share
+    of the raw MuJoCo speed the actor keeps. Medians over repeats; wall clock and CPU time (the
+    CPU figure is the one to trust on a machine shared with other jobs)."""
     from a2pr_core.envs.tasks import make_env
     from services.evaluator.actors import EvaluatorWorker, WorkItem
 
     worker = EvaluatorWorker(0)
     worker.run(WorkItem("bench", 0, "returns", tuple(range(16)), seed=0), data)  # load + warm up
     env_id = worker._checkpoint(("bench", 0), data)[0].env_id  # type: ignore[attr-defined]
+    log: list[tuple[int | None, list[np.ndarray]]] = []
+    _record_actions(worker._envs.get(env_id, worker.batch), log)
     env = make_env(env_id)
     rows: list[dict[str, float]] = []
     for _ in range(repeats):
+        log.clear()
         w0, c0 = _clock()
         r = worker.run(WorkItem("bench", 0, "returns", tuple(range(episodes)), seed=0), data)
         w1, c1 = _clock()
-        actions = np.random.default_rng(0).uniform(-1, 1, (r.env_steps, *env.action_space.shape)).astype(np.float32)
-        n = 0
-        for e in r.episodes:
-            env.reset(seed=e.seed)
-            for _ in range(e.length):
-                env.step(actions[n])
-                n += 1
+        for seed, actions in log:
+            env.reset(seed=seed)
+            for a in actions:
+                env.step(a)
         w2, c2 = _clock()
         rows.append({"steps": r.env_steps, "wall": w1 - w0, "cpu": c1 - c0, "env_wall": w2 - w1, "env_cpu": c2 - c1})
     env.close()
