@@ -70,10 +70,11 @@ class Evaluator:
 
 
 @pytest.fixture
-def evaluators(tmp_path: Path) -> Iterator[list[Evaluator]]:
+def evaluators() -> Iterator[tuple[list[Evaluator], Path]]:
+    """(evaluators started by the test, Ray temp dir); every one is killed with its session."""
     started: list[Evaluator] = []
     ray_tmp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))  # short: Ray's socket paths are limited
-    yield started
+    yield started, ray_tmp
     for e in started:
         e.kill()
     shutil.rmtree(ray_tmp, ignore_errors=True)
@@ -92,7 +93,7 @@ def _recorded(root: Path, run_id: str) -> tuple[list[tuple[int, str]], set[int]]
 def test_a_killed_evaluator_restarts_where_it_was(learner_proc, evaluators, tmp_path: Path) -> None:
     root = tmp_path / "root"
     learner = learner_proc(root, metrics=False)
-    ray_tmp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))
+    evaluators, ray_tmp = evaluators
     log = tmp_path / "evaluator.log"
     evaluators.append(Evaluator(learner.address, log, ray_tmp))
     with LearnerClient(learner.address) as client:
@@ -125,4 +126,3 @@ def test_a_killed_evaluator_restarts_where_it_was(learner_proc, evaluators, tmp_
     steps = [s for s, _ in results]
     assert len(steps) == len(set(steps))  # one 'returns' result per checkpoint in the record
     assert scheduled - set(steps) <= skipped, (sorted(scheduled - set(steps)), sorted(skipped))  # lost = recorded skips
-    shutil.rmtree(ray_tmp, ignore_errors=True)
