@@ -91,3 +91,14 @@ def test_dashboard_shape() -> None:
     assert [re.match(r"a2pr_\w+", t["expr"]).group(0) for t in headline["targets"]] == [  # type: ignore[union-attr]
         "a2pr_eval_q_estimate", "a2pr_eval_mc_true_value", "a2pr_eval_value_error"]
     assert DASHBOARD.read_text().endswith("\n")
+
+
+def test_dashboard_panels_do_not_overlap() -> None:
+    cells: dict[tuple[int, int], str] = {}
+    for p in dashboard()["panels"]:
+        g = p["gridPos"]
+        assert 0 <= g["x"] and g["x"] + g["w"] <= 24, p["title"]
+        for x in range(g["x"], g["x"] + g["w"]):
+            for y in range(g["y"], g["y"] + g["h"]):
+                assert (x, y) not in cells, f"{p['title']} overlaps {cells[(x, y)]}"
+                cells[(x, y)] = p["title"]
