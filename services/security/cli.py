@@ -6,9 +6,10 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 from typing import Any
 
-from services.security.auth import TokenInterceptor, load_tokens
+from services.security.auth import TOKEN_FILE_ENV, WRITE_TOKEN_FILE_ENV, TokenInterceptor, load_tokens
 from services.security.tls import check_bind, server_credentials
 
 log = logging.getLogger(__name__)
@@ -41,10 +42,21 @@ def server_security(args: argparse.Namespace) -> tuple[list[Any], Any]:
     tokens = load_tokens(getattr(args, "token_file", None), getattr(args, "write_token_file", None))
     check_bind(getattr(args, "host", "127.0.0.1"), bool(cert), tokens, bool(getattr(args, "insecure", False)))
     credentials = server_credentials(cert, key, getattr(args, "tls_client_ca", None)) if cert else None
+    _share_token_files_with_own_clients(getattr(args, "token_file", None), getattr(args, "write_token_file", None))
     interceptors = [TokenInterceptor(tokens)] if tokens.enabled else []
     log.info("learner access: %s, %r", "TLS" + (" (mutual)" if getattr(args, "tls_client_ca", None) else "") if cert
              else "plaintext", tokens)
     return interceptors, credentials
+
+
+def _share_token_files_with_own_clients(token_file: str | None, write_token_file: str | None) -> None:
+    """``a2pr up`` talks to its own learner (submit, watch, the in-process evaluator) through
+    ``LearnerClient``, which reads the environment: point it at the same files (paths only; the
+    tokens stay in the files). Variables already set are left alone."""
+    if token_file:
+        os.environ.setdefault(TOKEN_FILE_ENV, str(token_file))
+    if write_token_file:
+        os.environ.setdefault(WRITE_TOKEN_FILE_ENV, str(write_token_file))
 
 
 def add_client_security_arguments(p: argparse.ArgumentParser) -> None:

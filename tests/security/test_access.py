@@ -13,6 +13,8 @@ from pathlib import Path
 
 import grpc
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
@@ -242,3 +244,48 @@ def test_a_served_learner_keeps_its_token_out_of_its_command_line_and_output(lea
     assert "TLS" in output  # the access line was logged, without the token
     for secret in (READ_TOKEN, WRITE_TOKEN):
         assert secret.encode() not in cmdline and secret not in output and secret not in text
+
+
+def test_a_server_started_with_token_files_lets_its_own_clients_use_them(monkeypatch, token_files) -> None:
+    """``a2pr up`` submits and evaluates through ``LearnerClient`` in the serving process."""
+    from services.security.auth import client_token
+    from services.security.cli import server_security
+
+    for var in ("A2PR_TOKEN", "A2PR_WRITE_TOKEN", "A2PR_TOKEN_FILE", "A2PR_WRITE_TOKEN_FILE"):
+        monkeypatch.delenv(var, raising=False)
+    args = argparse.Namespace(host="127.0.0.1", tls_cert=None, tls_key=None, tls_client_ca=None,
+                              token_file=str(token_files[0]), write_token_file=str(token_files[1]), insecure=False)
+    interceptors, credentials = server_security(args)
+    assert len(interceptors) == 1 and credentials is None
+    assert client_token() == WRITE_TOKEN  # the write token: it also reads
+    import os
+
+    assert WRITE_TOKEN not in "".join(os.environ.values())  # paths in the environment, not tokens
+
+
+HEADER_TEXT = st.text(alphabet=st.characters(min_codepoint=0x20, max_codepoint=0x7E), max_size=200)
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
+@given(values=st.lists(st.one_of(HEADER_TEXT, HEADER_TEXT.map(lambda t: f"Bearer {t}"),
+                                 st.sampled_from([f"Bearer {READ_TOKEN}", f"bearer {WRITE_TOKEN}", f"Bearer  {READ_TOKEN}",
+                                                  f"Bearer {READ_TOKEN} ", READ_TOKEN, f"Token {READ_TOKEN}"])),
+                       min_size=0, max_size=3),
+       other=st.dictionaries(st.sampled_from(["x-a2pr", "user-agent-extra", "token", "x-token"]), HEADER_TEXT, max_size=3))
+def test_any_authorization_metadata_is_either_a_valid_token_or_unauthenticated(secure_learner, pki, values, other) -> None:
+    metadata = [(k, v) for k, v in other.items()] + [("authorization", v) for v in values]
+    with _tls(secure_learner, pki) as channel:
+        stub = learner_pb2_grpc.LearnerStub(channel)
+        try:
+            stub.ListRuns(learner_pb2.ListRunsRequest(), metadata=metadata, timeout=10)
+            code = CODE.OK
+        except grpc.RpcError as exc:
+            code = exc.code()
+        except ValueError:  # the client refuses metadata gRPC cannot send (e.g. trailing spaces)
+            return
+    first = values[0] if values else None
+    scheme, _, token = (first or "").partition(" ")
+    valid = first is not None and scheme.lower() == "bearer" and token.strip() in (READ_TOKEN, WRITE_TOKEN)
+    assert code is (CODE.OK if valid else CODE.UNAUTHENTICATED), (metadata, code)
+    with _tls(secure_learner, pki) as channel:
+        assert _health(channel) == health_pb2.HealthCheckResponse.SERVING
