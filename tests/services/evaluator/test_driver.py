@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from services.evaluator.driver import EvaluatorDriver
+from services.evaluator.driver import EvaluatorDriver, RunFollow
 from services.evaluator.pool import EvaluatorPool
 from services.records import CheckpointBlob, CheckpointInfo, EvalResult, RunEvent, RunInfo, RunState, TrainingSpec
 
@@ -170,3 +170,43 @@ def _metrics_text(driver: EvaluatorDriver) -> str:
     from prometheus_client import generate_latest
 
     return generate_latest(driver.metrics.registry).decode()
+
+
+def test_dataset_states_are_the_rows_the_learner_draws(tmp_path, checkpoints) -> None:
+    """With mc_dataset_states, the evaluator restores the same dataset rows as the learner's
+    inline evaluation (rng([seed, step])), finding the file by name under its --data-dir."""
+    import h5py
+    import numpy as np
+
+    from a2pr_core.checkpoint import read_checkpoint_meta
+
+    from ..conftest import tiny_hopper_arrays
+
+    arrays = tiny_hopper_arrays(n=200)
+    n = len(arrays["observations"])
+    qpos = np.random.default_rng(0).normal(size=(n, 6))
+    qvel = np.random.default_rng(1).normal(size=(n, 6))
+    with h5py.File(tmp_path / "with-states.hdf5", "w") as f:
+        for k, v in arrays.items():
+            f[k] = v
+        f["infos/qpos"], f["infos/qvel"] = qpos, qvel
+
+    class NoPool:
+        size = 1
+
+    driver = EvaluatorDriver(ScriptedLearner(checkpoints), NoPool(), data_dir=tmp_path)  # type: ignore[arg-type]
+    meta = read_checkpoint_meta(checkpoints[100])
+    meta["train_config"].update(mc_dataset_states=5, dataset="/learner/elsewhere/with-states.hdf5", seed=3)
+    follow = driver.follows.setdefault("run-1", RunFollow("run-1"))
+    states = driver._dataset_states(follow, meta, 300)
+    from a2pr_core.data import load_dataset
+
+    data = load_dataset(str(tmp_path / "with-states.hdf5"), make_missing=False)  # what the learner trains on
+    rows = np.random.default_rng([3, 300]).choice(len(data), size=5, replace=False)
+    assert states is not None and list(states) == [int(r) for r in rows]
+    for r in rows:
+        np.testing.assert_array_equal(states[int(r)][0], data.qpos[r])
+        np.testing.assert_array_equal(states[int(r)][1], data.qvel[r])
+    meta["train_config"]["dataset"] = "missing.hdf5"
+    other = driver.follows.setdefault("run-2", RunFollow("run-2"))
+    assert driver._dataset_states(other, meta, 300) is None  # unavailable: initial states only
