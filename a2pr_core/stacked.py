@@ -1,7 +1,8 @@
 """Several independent seeds trained in one process, their parameters stacked.
 
 Seed ``i``'s networks become slices ``[i]`` of stacked weights of shape ``(S, in, out)`` (the
-twin critics ``(2S, in, out)``, seed-major), and every layer is one ``torch.baddbmm`` over the
+twin critics ``(2S, in, out)``: all Q1s, then all Q2s, so that Q1 alone is a contiguous slice),
+and every layer is one ``torch.baddbmm`` over the
 leading dimension. The algorithm's own ``update`` (A2PR, TD3+BC, IQL) runs unchanged on these
 stacked networks: the losses reduce over each seed's batch (``losses.batch_mean``) and sum over
 seeds, so each seed's gradient is exactly its own loss's gradient; Adam is elementwise, so one
@@ -47,23 +48,17 @@ class StackedMLP(nn.Module):
             self.sources.append((w, [(s, lin.weight, "w") for s, lin in zip(seeds, col)]))
             self.sources.append((b, [(s, lin.bias, "b") for s, lin in zip(seeds, col)]))
 
-    def forward(self, x: torch.Tensor, groups: int = 1, member: int | None = None) -> torch.Tensor:
-        """``x`` is ``(E, B, in)``; with ``member`` set, the weights are viewed as
-        ``(E / groups, groups, ...)`` and only member ``member`` of each group runs (``x`` then
-        has ``E / groups`` rows)."""
+    def forward(self, x: torch.Tensor, first: int | None = None) -> torch.Tensor:
+        """``x`` is ``(E, B, in)``; with ``first`` set, only the first ``first`` MLPs run (a
+        contiguous slice of the weights, no copy) and ``x`` has ``first`` rows."""
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            if member is not None:
-                w = w.unflatten(0, (-1, groups))[:, member]
-                b = b.unflatten(0, (-1, groups))[:, member]
+            if first is not None:
+                w, b = w[:first], b[:first]
             x = torch.baddbmm(b, x, w)
             if i < last:
                 x = torch.relu_(x)
         return x
-
-
-def _seed_major(mlps_per_seed: Sequence[Sequence[MLP]]) -> list[MLP]:
-    return [m for group in mlps_per_seed for m in group]
 
 
 class StackedActor(nn.Module):
@@ -78,21 +73,23 @@ class StackedActor(nn.Module):
 
 
 class StackedTwinQ(nn.Module):
-    """All seeds' Q1 and Q2 as one ``(2S, ...)`` stack: both critics of all seeds in one matmul per layer."""
+    """All seeds' Q1 and Q2 as one ``(2S, ...)`` stack (Q1s first): both critics of all seeds in
+    one matmul per layer."""
 
     def __init__(self, twins: Sequence[TwinQ], seeds: Sequence[int]) -> None:
         super().__init__()
-        self.net = StackedMLP(_seed_major([(t.q1, t.q2) for t in twins]), [s for s in seeds for _ in (0, 1)])
+        self.n = len(twins)
+        self.net = StackedMLP([t.q1 for t in twins] + [t.q2 for t in twins], list(seeds) + list(seeds))
         self.sources = self.net.sources
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         sa = torch.cat([obs, act], dim=-1)
         n, b, d = sa.shape
-        q = self.net(sa.unsqueeze(1).expand(n, 2, b, d).reshape(2 * n, b, d)).unflatten(0, (n, 2))
-        return q[:, 0], q[:, 1]
+        q = self.net(sa.expand(2, n, b, d).reshape(2 * n, b, d))
+        return q[:n], q[n:]
 
     def q1_value(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([obs, act], dim=-1), groups=2, member=0)
+        return self.net(torch.cat([obs, act], dim=-1), first=self.n)
 
 
 class StackedValue(nn.Module):
