@@ -43,7 +43,11 @@ def server_security(args: argparse.Namespace) -> tuple[list[Any], Any]:
     check_bind(getattr(args, "host", "127.0.0.1"), bool(cert), tokens, bool(getattr(args, "insecure", False)))
     credentials = server_credentials(cert, key, getattr(args, "tls_client_ca", None)) if cert else None
     _share_token_files_with_own_clients(getattr(args, "token_file", None), getattr(args, "write_token_file", None))
+    from services.security.decoding import StrictDecodingInterceptor
+
+    # The token check first: an unauthenticated caller learns nothing, not even about parsing.
     interceptors = [TokenInterceptor(tokens)] if tokens.enabled else []
+    interceptors.append(StrictDecodingInterceptor())
     log.info("learner access: %s, %r", "TLS" + (" (mutual)" if getattr(args, "tls_client_ca", None) else "") if cert
              else "plaintext", tokens)
     return interceptors, credentials

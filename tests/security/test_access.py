@@ -256,7 +256,7 @@ def test_a_server_started_with_token_files_lets_its_own_clients_use_them(monkeyp
     args = argparse.Namespace(host="127.0.0.1", tls_cert=None, tls_key=None, tls_client_ca=None,
                               token_file=str(token_files[0]), write_token_file=str(token_files[1]), insecure=False)
     interceptors, credentials = server_security(args)
-    assert len(interceptors) == 1 and credentials is None
+    assert len(interceptors) == 2 and credentials is None
     assert client_token() == WRITE_TOKEN  # the write token: it also reads
     import os
 

@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 
 from proto.a2pr.v1 import learner_pb2, learner_pb2_grpc, telemetry_pb2
 from services.learner.server import serve
+from services.security.decoding import StrictDecodingInterceptor
 from tests.reliability.procs import tree_snapshot
 from tests.security.hostile import HOSTILE_NAMES, InstantTrainer, trap_tree
 
@@ -56,8 +57,10 @@ class Env:
 def env(tmp_path_factory: pytest.TempPathFactory, data_dir: Path) -> Iterator[Env]:
     base = tmp_path_factory.mktemp("hostile")
     data, _ = trap_tree(base, data_dir)
+    # As ``a2pr learner serve`` builds it: with the strict decoding interceptor.
     server = serve(port=0, root_dir=base / "root", metrics_port=None, data_dir=data, max_active_runs=2,
-                   make_missing_datasets=False, trainer_factory=InstantTrainer)
+                   make_missing_datasets=False, trainer_factory=InstantTrainer,
+                   interceptors=[StrictDecodingInterceptor()])
     stub = learner_pb2_grpc.LearnerStub(grpc.insecure_channel(server.address))
     spec = telemetry_pb2.TrainingSpec(algorithm="td3bc", task="hopper-random", dataset="tiny-hopper.hdf5", steps=100)
     run = stub.StartTraining(learner_pb2.StartTrainingRequest(spec=spec), timeout=30)
@@ -247,7 +250,7 @@ def test_undecodable_bytes_on_every_method(env: Env) -> None:
         call = make(f"/a2pr.v1.Learner/{method}", request_serializer=None, response_deserializer=None)
         for payload in garbage:
             code = _code(lambda: call(payload, timeout=10))
-            # gRPC itself refuses what it cannot parse (INTERNAL "failed to deserialize"), before
-            # the servicer runs; the learner keeps serving.
-            assert code in ALLOWED | {CODE.INTERNAL, CODE.UNKNOWN}, (method, code)
+            # gRPC alone answers INTERNAL "Exception deserializing request!"; the interceptor
+            # makes it the client's error.
+            assert code is CODE.INVALID_ARGUMENT, (method, payload, code)
             env.check_alive()
