@@ -139,7 +139,6 @@ class EvaluatorDriver:
         max_steps: int | None = None,
         data_dir: str | os.PathLike[str] | None = None,
         name: str | None = None,
-        sleep: Callable[[float], None] = time.sleep,
     ) -> None:
         self.client = client
         self.pool = pool
@@ -154,7 +153,6 @@ class EvaluatorDriver:
         self._cond = threading.Condition()
         self.follows: dict[str, RunFollow] = {}
         self._done_runs: set[str] = set()
-        self._sleep = sleep
         self._last_discover = 0.0
         self._discover_backoff = BACKOFF_MIN_S
         self._report_retry_at = 0.0
