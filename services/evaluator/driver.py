@@ -134,7 +134,7 @@ class EvaluatorDriver:
         pool: EvaluatorPool,
         metrics: EvaluatorMetrics | None = None,
         runs: Sequence[str] | None = None,
-        discover_s: float = 2.0,
+        discover_s: float = 1.0,
         history_s: float = 1.5,
         max_steps: int | None = None,
         data_dir: str | os.PathLike[str] | None = None,
@@ -201,7 +201,8 @@ class EvaluatorDriver:
     def _follow(self, run: RunInfo, follow: RunFollow | None) -> None:
         if follow is None:
             follow = RunFollow(run.run_id, run.spec.algorithm, run.spec.task)
-            follow.recorded = self._recorded(run.run_id)
+            # A run with no recorded result has no history to read (a new run: no delay).
+            follow.recorded = self._recorded(run.run_id) if run.latest_evaluations else set()
             want = self._expected_kinds(run)
             by_step: dict[int, set[tuple[str, float]]] = {}
             for step, kind, sigma in follow.recorded:

@@ -46,6 +46,7 @@ class ScriptedLearner:
     def run(self) -> RunInfo:
         return RunInfo("run-1", self.state, TrainingSpec("a2pr", "hopper-medium-replay", steps=500),
                        step=500, total_steps=500, last_checkpoint_step=500,
+                       latest_evaluations=tuple(self.recorded.values()),
                        train_config={"eval_every": 100.0, "eval_episodes": 2.0, "mc_states": 2.0, "noise_sigmas": [0.5]})
 
     def list(self, states: Any = (), page_size: int = 0) -> list[RunInfo]:
