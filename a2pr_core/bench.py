@@ -368,7 +368,9 @@ def bench_train(
 # Dataset generation
 
 
-def bench_data(names: Sequence[str] = ("hopper-random", "maze"), size: int = 20_000, seed: int = 0) -> dict[str, Any]:
+def bench_data(
+    names: Sequence[str] = ("hopper-random", "hopper-medium", "maze"), size: int = 20_000, seed: int = 0
+) -> dict[str, Any]:
     """Transitions/s of the dataset factory's in-memory generation, per dataset."""
     from a2pr_core.data.factory import catalog
 

@@ -86,8 +86,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 def _add_data(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("data", help="dataset generation transitions/s",
                        description="Times the dataset factory's in-memory generation.")
-    p.add_argument("--names", type=_names, default=["hopper-random", "maze"],
-                   help="datasets (default: hopper-random,maze; zoo-based ones need a trained zoo)")
+    p.add_argument("--names", type=_names, default=["hopper-random", "hopper-medium", "maze"],
+                   help="datasets (default: hopper-random,hopper-medium,maze; zoo-based ones need a trained zoo)")
     p.add_argument("--size", type=int, default=20_000, help="transitions per dataset (default: 20000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
