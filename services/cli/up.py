@@ -58,6 +58,7 @@ def _start_evaluator(
                 metrics_port=None if args.evaluator_metrics_port < 0 else args.evaluator_metrics_port,
                 stop_event=stop,
                 on_ready=ready,
+                data_dir=args.data_dir,  # dataset states for Monte-Carlo values from qpos/qvel
             )
         except Exception:
             log.exception("the evaluator stopped with an error")
