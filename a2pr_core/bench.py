@@ -10,7 +10,10 @@ shapes, by the rate of one large float32 matmul (256x750 @ 750x750) measured in 
 from __future__ import annotations
 
 import gc
+import json
 import resource
+import subprocess
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -189,6 +192,15 @@ def make_buffer(dataset: Dataset, device: torch.device) -> TransitionBuffer:
 
 
 def _peak_rss_bytes() -> int:
+    """This process's peak RSS: ``VmHWM`` (reset by exec, unlike ``ru_maxrss``, which a child
+    inherits from its parent), else ``ru_maxrss``."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
 
 
@@ -198,6 +210,32 @@ def _rss_bytes() -> int:
             return int(fh.read().split()[1]) * resource.getpagesize()
     except OSError:
         return 0
+
+
+def memory_probe(n: int, case: str, device: str) -> dict[str, int]:
+    """Peak RSS of a fresh process holding an ``n``-transition dataset and stepping ``case`` 20
+    times (the learner's footprint: the dataset as loaded, its device copy, the networks)."""
+    code = ("import json; from a2pr_core.bench import _probe; "
+            f"print(json.dumps(_probe({int(n)}, {case!r}, {device!r})))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _probe(n: int, case: str, device: str) -> dict[str, int]:
+    dev = torch.device(device)
+    base = _peak_rss_bytes()
+    dataset = synthetic_dataset(n)
+    buffer = make_buffer(dataset, dev)
+    algo, overrides = CASES[case]
+    cfg = resolve_algo_config(algo, "hopper-medium", overrides)
+    alg = build_algorithm(algo, cfg, OBS_DIM, ACT_DIM, MAX_ACTION, dev, 0)
+    for _ in range(20):
+        alg.update(buffer.sample(cfg.batch_size, alg.generator))
+    _sync(dev)
+    out = {"transitions": n, "peak_rss_bytes": _peak_rss_bytes(), "rss_after_imports_bytes": base}
+    if dev.type == "cuda":
+        out["peak_cuda_bytes"] = int(torch.cuda.max_memory_allocated(dev))
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -344,9 +382,8 @@ def bench_train(
         out["dataset_size"][str(n)] = r
         del buf
         gc.collect()
-    out["peak_rss_bytes"] = _peak_rss_bytes()
-    if dev.type == "cuda":
-        out["peak_cuda_bytes"] = int(torch.cuda.max_memory_allocated(dev))
+    log(f"learner memory with {max(dataset_sizes)} transitions (fresh process)")
+    out["learner_memory"] = memory_probe(max(dataset_sizes), main_case, str(dev))
 
     if seeds > 1:
         log(f"{seeds} stacked seeds")
