@@ -24,6 +24,7 @@ import torch
 from a2pr_core.algos import Algorithm, build_algorithm
 from a2pr_core.checkpoint import checkpoint_bytes, checkpoint_path, list_checkpoints, load_checkpoint, save_checkpoint
 from a2pr_core.config import TrainConfig, config_to_dict
+from a2pr_core.data.paths import atomic_path
 from a2pr_core.data.dataset import Dataset, DatasetError, ObservationNormalizer, TransitionBuffer, validate_arrays
 from a2pr_core.envs.tasks import make_env, parse_task
 from a2pr_core.evaluation import EvalReport, evaluate_returns, monte_carlo_values, value_report
@@ -161,9 +162,10 @@ class Trainer:
     def run(self, stop_event: threading.Event | None = None) -> TrainResult:
         cfg = self.config
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        (self.out_dir / "config.json").write_text(
-            json.dumps({"train": config_to_dict(cfg), "algo": config_to_dict(self.algo_config), "env_id": self.env_id}, indent=2)
-        )
+        with atomic_path(self.out_dir / "config.json") as tmp:
+            tmp.write_text(json.dumps(
+                {"train": config_to_dict(cfg), "algo": config_to_dict(self.algo_config), "env_id": self.env_id}, indent=2
+            ))
         bar = None
         if self.progress:
             from tqdm import tqdm
