@@ -36,7 +36,7 @@ def _dataset(path: Path, n: int = 5000, seed: int = 0) -> None:
 
 
 def _train(client, args, consumers: bool) -> tuple[float, dict[str, float]]:
-    from proto.a2pr.v1 import learner_pb2
+    from a2pr.v1 import learner_pb2
 
     run = client.start(
         "a2pr", "hopper-medium", args.steps, dataset="bench.hdf5", overrides={"batch_size": args.batch_size},

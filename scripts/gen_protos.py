@@ -5,9 +5,11 @@ Usage (from anywhere; paths are relative to the repository root)::
     python scripts/gen_protos.py            # rewrite proto/a2pr/v1/*_pb2*.py and *.pyi
     python scripts/gen_protos.py --check    # regenerate into a temporary dir, exit 1 on a diff
 
-protoc runs with ``-I .`` from the repository root, so generated modules import each other as
-``from proto.a2pr.v1 import telemetry_pb2`` and the descriptors carry the file names
-``proto/a2pr/v1/*.proto``. The code depends on the grpcio-tools version (pinned in
+protoc runs with ``-I proto``, so the generated modules form the Python package ``a2pr.v1``
+(installed from ``proto/a2pr`` through ``package-dir`` in pyproject.toml; the name ``proto`` is
+taken by proto-plus, a dependency of Ray's), import each other as
+``from a2pr.v1 import telemetry_pb2`` and the descriptors carry the file names
+``a2pr/v1/*.proto``. The code depends on the grpcio-tools version (pinned in
 pyproject.toml); upgrading it means regenerating.
 """
 
@@ -22,7 +24,8 @@ import tempfile
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
-PROTO_DIR = Path("proto") / "a2pr" / "v1"
+PROTO_ROOT = Path("proto")  # the include root: files are a2pr/v1/*.proto below it
+PROTO_DIR = PROTO_ROOT / "a2pr" / "v1"
 GENERATED_SUFFIXES = ("_pb2.py", "_pb2_grpc.py", "_pb2.pyi")
 
 
@@ -32,8 +35,8 @@ def proto_files() -> list[Path]:
 
 
 def generated_files(root: Path) -> list[Path]:
-    """Generated files under ``root / proto/a2pr/v1``, relative to ``root``."""
-    directory = root / PROTO_DIR
+    """Generated files under ``root / a2pr/v1``, relative to ``root`` (``root`` is the include root)."""
+    directory = root / "a2pr" / "v1"
     return sorted(
         p.relative_to(root)
         for p in directory.iterdir()
@@ -49,12 +52,12 @@ def generate(out_root: Path) -> None:
     include = Path(protoc.__file__).parent / "_proto"  # google/protobuf/*.proto
     args = [
         "grpc_tools.protoc",
-        "-I.",
+        f"-I{PROTO_ROOT}",
         f"-I{include}",
         f"--python_out={out_root}",
         f"--grpc_python_out={out_root}",
         f"--pyi_out={out_root}",
-        *[str(p) for p in proto_files()],
+        *[str(p.relative_to(PROTO_ROOT)) for p in proto_files()],
     ]
 
     cwd = os.getcwd()
@@ -73,11 +76,11 @@ def check() -> list[str]:
         tmp_root = Path(tmp)
         generate(tmp_root)
         fresh = set(generated_files(tmp_root))
-        committed = set(generated_files(REPO_ROOT))
+        committed = set(generated_files(REPO_ROOT / PROTO_ROOT))
         problems = [f"missing from the tree: {p}" for p in sorted(fresh - committed)]
         problems += [f"not generated from any .proto: {p}" for p in sorted(committed - fresh)]
         for rel in sorted(fresh & committed):
-            if not filecmp.cmp(tmp_root / rel, REPO_ROOT / rel, shallow=False):
+            if not filecmp.cmp(tmp_root / rel, REPO_ROOT / PROTO_ROOT / rel, shallow=False):
                 problems.append(f"stale: {rel}")
         return problems
 
@@ -98,10 +101,10 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="a2pr-protos-") as tmp:
         tmp_root = Path(tmp)
         generate(tmp_root)
-        for old in generated_files(REPO_ROOT):
-            (REPO_ROOT / old).unlink()
+        for old in generated_files(REPO_ROOT / PROTO_ROOT):
+            (REPO_ROOT / PROTO_ROOT / old).unlink()
         for rel in generated_files(tmp_root):
-            shutil.copyfile(tmp_root / rel, REPO_ROOT / rel)
+            shutil.copyfile(tmp_root / rel, REPO_ROOT / PROTO_ROOT / rel)
             print(f"wrote {rel}")
     return 0
 

@@ -13,7 +13,7 @@ from typing import Any
 
 from google.protobuf import json_format, struct_pb2, timestamp_pb2
 
-from proto.a2pr.v1 import learner_pb2, telemetry_pb2
+from a2pr.v1 import learner_pb2, telemetry_pb2
 from services.records import (
     CheckpointChunk,
     CheckpointInfo,

@@ -19,7 +19,7 @@ import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from proto.a2pr.v1 import learner_pb2, learner_pb2_grpc
+from a2pr.v1 import learner_pb2, learner_pb2_grpc
 from services.learner.handler import LearnerHandler
 from services.learner.servicer import LearnerServicer
 from services.telemetry.prometheus_sink import LearnerMetrics, MetricsServer

@@ -15,7 +15,7 @@ from typing import Any, TypeVar
 
 import grpc
 
-from proto.a2pr.v1 import learner_pb2, learner_pb2_grpc
+from a2pr.v1 import learner_pb2, learner_pb2_grpc
 from services.learner import serde
 from services.learner.handler import InvalidArgument, LearnerHandler, NotFound, ResourceExhausted
 

@@ -20,7 +20,7 @@ def test_generated_code_is_up_to_date() -> None:
 
 
 def test_generated_modules_import_by_package_path() -> None:
-    from proto.a2pr.v1 import learner_pb2, learner_pb2_grpc, telemetry_pb2
+    from a2pr.v1 import learner_pb2, learner_pb2_grpc, telemetry_pb2
 
     assert learner_pb2.DESCRIPTOR.services_by_name["Learner"].full_name == "a2pr.v1.Learner"
     assert telemetry_pb2.EvalResult.DESCRIPTOR.full_name == "a2pr.v1.EvalResult"

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-from proto.a2pr.v1 import learner_pb2, learner_pb2_grpc, telemetry_pb2
+from a2pr.v1 import learner_pb2, learner_pb2_grpc, telemetry_pb2
 from services.learner.client import LearnerClient
 from services.learner.server import serve
 from services.security.auth import TokenError, TokenInterceptor, load_tokens

@@ -15,7 +15,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from proto.a2pr.v1 import learner_pb2, learner_pb2_grpc, telemetry_pb2
+from a2pr.v1 import learner_pb2, learner_pb2_grpc, telemetry_pb2
 from services.learner.server import serve
 from services.security.decoding import StrictDecodingInterceptor
 from tests.reliability.procs import tree_snapshot

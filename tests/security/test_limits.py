@@ -11,7 +11,7 @@ import grpc
 import pytest
 from prometheus_client import generate_latest
 
-from proto.a2pr.v1 import learner_pb2, learner_pb2_grpc, telemetry_pb2
+from a2pr.v1 import learner_pb2, learner_pb2_grpc, telemetry_pb2
 from services.learner.client import LearnerClient
 from services.learner.server import MAX_MESSAGE_BYTES, serve
 from tests.reliability.procs import ALGO, DATASET, FAST, TASK

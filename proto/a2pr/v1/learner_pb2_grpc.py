@@ -3,7 +3,7 @@
 import grpc
 import warnings
 
-from proto.a2pr.v1 import learner_pb2 as proto_dot_a2pr_dot_v1_dot_learner__pb2
+from a2pr.v1 import learner_pb2 as a2pr_dot_v1_dot_learner__pb2
 
 GRPC_GENERATED_VERSION = '1.86.0'
 GRPC_VERSION = grpc.__version__
@@ -18,7 +18,7 @@ except ImportError:
 if _version_not_supported:
     raise RuntimeError(
         f'The grpc package installed is at version {GRPC_VERSION},'
-        + ' but the generated code in proto/a2pr/v1/learner_pb2_grpc.py depends on'
+        + ' but the generated code in a2pr/v1/learner_pb2_grpc.py depends on'
         + f' grpcio>={GRPC_GENERATED_VERSION}.'
         + f' Please upgrade your grpc module to grpcio>={GRPC_GENERATED_VERSION}'
         + f' or downgrade your generated code using grpcio-tools<={GRPC_VERSION}.'
@@ -37,38 +37,38 @@ class LearnerStub:
         """
         self.StartTraining = channel.unary_unary(
                 '/a2pr.v1.Learner/StartTraining',
-                request_serializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.StartTrainingRequest.SerializeToString,
-                response_deserializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.Run.FromString,
+                request_serializer=a2pr_dot_v1_dot_learner__pb2.StartTrainingRequest.SerializeToString,
+                response_deserializer=a2pr_dot_v1_dot_learner__pb2.Run.FromString,
                 _registered_method=True)
         self.StopTraining = channel.unary_unary(
                 '/a2pr.v1.Learner/StopTraining',
-                request_serializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.StopTrainingRequest.SerializeToString,
-                response_deserializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.Run.FromString,
+                request_serializer=a2pr_dot_v1_dot_learner__pb2.StopTrainingRequest.SerializeToString,
+                response_deserializer=a2pr_dot_v1_dot_learner__pb2.Run.FromString,
                 _registered_method=True)
         self.GetRun = channel.unary_unary(
                 '/a2pr.v1.Learner/GetRun',
-                request_serializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.GetRunRequest.SerializeToString,
-                response_deserializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.Run.FromString,
+                request_serializer=a2pr_dot_v1_dot_learner__pb2.GetRunRequest.SerializeToString,
+                response_deserializer=a2pr_dot_v1_dot_learner__pb2.Run.FromString,
                 _registered_method=True)
         self.ListRuns = channel.unary_unary(
                 '/a2pr.v1.Learner/ListRuns',
-                request_serializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.ListRunsRequest.SerializeToString,
-                response_deserializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.ListRunsResponse.FromString,
+                request_serializer=a2pr_dot_v1_dot_learner__pb2.ListRunsRequest.SerializeToString,
+                response_deserializer=a2pr_dot_v1_dot_learner__pb2.ListRunsResponse.FromString,
                 _registered_method=True)
         self.WatchRun = channel.unary_stream(
                 '/a2pr.v1.Learner/WatchRun',
-                request_serializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.WatchRunRequest.SerializeToString,
-                response_deserializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.RunEvent.FromString,
+                request_serializer=a2pr_dot_v1_dot_learner__pb2.WatchRunRequest.SerializeToString,
+                response_deserializer=a2pr_dot_v1_dot_learner__pb2.RunEvent.FromString,
                 _registered_method=True)
         self.StreamCheckpoints = channel.unary_stream(
                 '/a2pr.v1.Learner/StreamCheckpoints',
-                request_serializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.StreamCheckpointsRequest.SerializeToString,
-                response_deserializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.CheckpointChunk.FromString,
+                request_serializer=a2pr_dot_v1_dot_learner__pb2.StreamCheckpointsRequest.SerializeToString,
+                response_deserializer=a2pr_dot_v1_dot_learner__pb2.CheckpointChunk.FromString,
                 _registered_method=True)
         self.ReportEvaluation = channel.unary_unary(
                 '/a2pr.v1.Learner/ReportEvaluation',
-                request_serializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.ReportEvaluationRequest.SerializeToString,
-                response_deserializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.ReportEvaluationResponse.FromString,
+                request_serializer=a2pr_dot_v1_dot_learner__pb2.ReportEvaluationRequest.SerializeToString,
+                response_deserializer=a2pr_dot_v1_dot_learner__pb2.ReportEvaluationResponse.FromString,
                 _registered_method=True)
 
 
@@ -138,38 +138,38 @@ def add_LearnerServicer_to_server(servicer, server):
     rpc_method_handlers = {
             'StartTraining': grpc.unary_unary_rpc_method_handler(
                     servicer.StartTraining,
-                    request_deserializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.StartTrainingRequest.FromString,
-                    response_serializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.Run.SerializeToString,
+                    request_deserializer=a2pr_dot_v1_dot_learner__pb2.StartTrainingRequest.FromString,
+                    response_serializer=a2pr_dot_v1_dot_learner__pb2.Run.SerializeToString,
             ),
             'StopTraining': grpc.unary_unary_rpc_method_handler(
                     servicer.StopTraining,
-                    request_deserializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.StopTrainingRequest.FromString,
-                    response_serializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.Run.SerializeToString,
+                    request_deserializer=a2pr_dot_v1_dot_learner__pb2.StopTrainingRequest.FromString,
+                    response_serializer=a2pr_dot_v1_dot_learner__pb2.Run.SerializeToString,
             ),
             'GetRun': grpc.unary_unary_rpc_method_handler(
                     servicer.GetRun,
-                    request_deserializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.GetRunRequest.FromString,
-                    response_serializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.Run.SerializeToString,
+                    request_deserializer=a2pr_dot_v1_dot_learner__pb2.GetRunRequest.FromString,
+                    response_serializer=a2pr_dot_v1_dot_learner__pb2.Run.SerializeToString,
             ),
             'ListRuns': grpc.unary_unary_rpc_method_handler(
                     servicer.ListRuns,
-                    request_deserializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.ListRunsRequest.FromString,
-                    response_serializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.ListRunsResponse.SerializeToString,
+                    request_deserializer=a2pr_dot_v1_dot_learner__pb2.ListRunsRequest.FromString,
+                    response_serializer=a2pr_dot_v1_dot_learner__pb2.ListRunsResponse.SerializeToString,
             ),
             'WatchRun': grpc.unary_stream_rpc_method_handler(
                     servicer.WatchRun,
-                    request_deserializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.WatchRunRequest.FromString,
-                    response_serializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.RunEvent.SerializeToString,
+                    request_deserializer=a2pr_dot_v1_dot_learner__pb2.WatchRunRequest.FromString,
+                    response_serializer=a2pr_dot_v1_dot_learner__pb2.RunEvent.SerializeToString,
             ),
             'StreamCheckpoints': grpc.unary_stream_rpc_method_handler(
                     servicer.StreamCheckpoints,
-                    request_deserializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.StreamCheckpointsRequest.FromString,
-                    response_serializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.CheckpointChunk.SerializeToString,
+                    request_deserializer=a2pr_dot_v1_dot_learner__pb2.StreamCheckpointsRequest.FromString,
+                    response_serializer=a2pr_dot_v1_dot_learner__pb2.CheckpointChunk.SerializeToString,
             ),
             'ReportEvaluation': grpc.unary_unary_rpc_method_handler(
                     servicer.ReportEvaluation,
-                    request_deserializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.ReportEvaluationRequest.FromString,
-                    response_serializer=proto_dot_a2pr_dot_v1_dot_learner__pb2.ReportEvaluationResponse.SerializeToString,
+                    request_deserializer=a2pr_dot_v1_dot_learner__pb2.ReportEvaluationRequest.FromString,
+                    response_serializer=a2pr_dot_v1_dot_learner__pb2.ReportEvaluationResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -198,8 +198,8 @@ class Learner:
             request,
             target,
             '/a2pr.v1.Learner/StartTraining',
-            proto_dot_a2pr_dot_v1_dot_learner__pb2.StartTrainingRequest.SerializeToString,
-            proto_dot_a2pr_dot_v1_dot_learner__pb2.Run.FromString,
+            a2pr_dot_v1_dot_learner__pb2.StartTrainingRequest.SerializeToString,
+            a2pr_dot_v1_dot_learner__pb2.Run.FromString,
             options,
             channel_credentials,
             insecure,
@@ -225,8 +225,8 @@ class Learner:
             request,
             target,
             '/a2pr.v1.Learner/StopTraining',
-            proto_dot_a2pr_dot_v1_dot_learner__pb2.StopTrainingRequest.SerializeToString,
-            proto_dot_a2pr_dot_v1_dot_learner__pb2.Run.FromString,
+            a2pr_dot_v1_dot_learner__pb2.StopTrainingRequest.SerializeToString,
+            a2pr_dot_v1_dot_learner__pb2.Run.FromString,
             options,
             channel_credentials,
             insecure,
@@ -252,8 +252,8 @@ class Learner:
             request,
             target,
             '/a2pr.v1.Learner/GetRun',
-            proto_dot_a2pr_dot_v1_dot_learner__pb2.GetRunRequest.SerializeToString,
-            proto_dot_a2pr_dot_v1_dot_learner__pb2.Run.FromString,
+            a2pr_dot_v1_dot_learner__pb2.GetRunRequest.SerializeToString,
+            a2pr_dot_v1_dot_learner__pb2.Run.FromString,
             options,
             channel_credentials,
             insecure,
@@ -279,8 +279,8 @@ class Learner:
             request,
             target,
             '/a2pr.v1.Learner/ListRuns',
-            proto_dot_a2pr_dot_v1_dot_learner__pb2.ListRunsRequest.SerializeToString,
-            proto_dot_a2pr_dot_v1_dot_learner__pb2.ListRunsResponse.FromString,
+            a2pr_dot_v1_dot_learner__pb2.ListRunsRequest.SerializeToString,
+            a2pr_dot_v1_dot_learner__pb2.ListRunsResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -306,8 +306,8 @@ class Learner:
             request,
             target,
             '/a2pr.v1.Learner/WatchRun',
-            proto_dot_a2pr_dot_v1_dot_learner__pb2.WatchRunRequest.SerializeToString,
-            proto_dot_a2pr_dot_v1_dot_learner__pb2.RunEvent.FromString,
+            a2pr_dot_v1_dot_learner__pb2.WatchRunRequest.SerializeToString,
+            a2pr_dot_v1_dot_learner__pb2.RunEvent.FromString,
             options,
             channel_credentials,
             insecure,
@@ -333,8 +333,8 @@ class Learner:
             request,
             target,
             '/a2pr.v1.Learner/StreamCheckpoints',
-            proto_dot_a2pr_dot_v1_dot_learner__pb2.StreamCheckpointsRequest.SerializeToString,
-            proto_dot_a2pr_dot_v1_dot_learner__pb2.CheckpointChunk.FromString,
+            a2pr_dot_v1_dot_learner__pb2.StreamCheckpointsRequest.SerializeToString,
+            a2pr_dot_v1_dot_learner__pb2.CheckpointChunk.FromString,
             options,
             channel_credentials,
             insecure,
@@ -360,8 +360,8 @@ class Learner:
             request,
             target,
             '/a2pr.v1.Learner/ReportEvaluation',
-            proto_dot_a2pr_dot_v1_dot_learner__pb2.ReportEvaluationRequest.SerializeToString,
-            proto_dot_a2pr_dot_v1_dot_learner__pb2.ReportEvaluationResponse.FromString,
+            a2pr_dot_v1_dot_learner__pb2.ReportEvaluationRequest.SerializeToString,
+            a2pr_dot_v1_dot_learner__pb2.ReportEvaluationResponse.FromString,
             options,
             channel_credentials,
             insecure,

@@ -17,10 +17,10 @@ CLIENT = textwrap.dedent(
     # Forget the editable install of a2pr (a .pth finder), so nothing of the repository can load.
     sys.meta_path = [f for f in sys.meta_path if "__editable__" not in getattr(f, "__module__", "")]
     import grpc
-    import proto
-    from proto.a2pr.v1 import learner_pb2, learner_pb2_grpc, telemetry_pb2
+    import a2pr
+    from a2pr.v1 import learner_pb2, learner_pb2_grpc, telemetry_pb2
 
-    assert proto.__file__.startswith(sys.argv[2]), proto.__file__  # the freshly generated code
+    assert a2pr.__file__.startswith(sys.argv[2]), a2pr.__file__  # the freshly generated code
     try:
         import services  # noqa: F401
         raise SystemExit("a2pr is importable from the client process")
@@ -56,11 +56,11 @@ def test_a_client_generated_from_the_protos_alone(learner, tmp_path: Path) -> No
     gen = tmp_path / "gen"
     gen.mkdir()
     include = Path(protoc.__file__).parent / "_proto"
-    protos = sorted(str(p.relative_to(REPO)) for p in (REPO / "proto" / "a2pr" / "v1").glob("*.proto"))
-    args = ["protoc", "-I.", f"-I{include}", f"--python_out={gen}", f"--grpc_python_out={gen}", *protos]
+    protos = sorted(str(p.relative_to(REPO / "proto")) for p in (REPO / "proto" / "a2pr" / "v1").glob("*.proto"))
+    args = ["protoc", "-Iproto", f"-I{include}", f"--python_out={gen}", f"--grpc_python_out={gen}", *protos]
     result = subprocess.run([sys.executable, "-m", "grpc_tools.protoc", *args[1:]], cwd=REPO, capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
-    for package in ("proto", "proto/a2pr", "proto/a2pr/v1"):
+    for package in ("a2pr", "a2pr/v1"):
         (gen / package / "__init__.py").touch()
     (gen / "client.py").write_text(CLIENT)
     run = subprocess.run(

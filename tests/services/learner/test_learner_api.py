@@ -76,7 +76,7 @@ def test_train_watch_stream_report_and_metrics(learner) -> None:
     client = LearnerClient(learner.address)
     run = _start(client, steps=100)
     # Two consumers that never read: training must not wait for them.
-    from proto.a2pr.v1 import learner_pb2, learner_pb2_grpc
+    from a2pr.v1 import learner_pb2, learner_pb2_grpc
 
     raw = learner_pb2_grpc.LearnerStub(grpc.insecure_channel(learner.address))
     stalled = [
@@ -175,11 +175,11 @@ INVALID_SPECS = [
 
 
 def test_each_invalid_request_gets_its_status_code_and_the_server_stays_up(learner) -> None:
-    from proto.a2pr.v1 import learner_pb2, telemetry_pb2
+    from a2pr.v1 import learner_pb2, telemetry_pb2
     from services.learner import serde
     from services.records import TrainingSpec
 
-    from proto.a2pr.v1 import learner_pb2_grpc
+    from a2pr.v1 import learner_pb2_grpc
 
     channel = grpc.insecure_channel(learner.address)
     stub = learner_pb2_grpc.LearnerStub(channel)

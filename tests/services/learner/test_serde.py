@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from proto.a2pr.v1 import learner_pb2, telemetry_pb2
+from a2pr.v1 import learner_pb2, telemetry_pb2
 from services.learner import serde
 from services.records import (
     CheckpointChunk,

@@ -1,1 +1,0 @@
-"""Protocol buffer definitions of a2pr's APIs, one package per API version (``proto/a2pr/v1``)."""
