@@ -37,6 +37,7 @@ def add_server_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-runs", type=int, default=4, help="most runs training at once (default: 4)")
     p.add_argument("--no-resume", action="store_true", help="do not resume runs interrupted by a previous shutdown")
     p.add_argument("--no-mcap", action="store_true", help="do not write MCAP telemetry files")
+    p.add_argument("--device", default="cpu", help="torch device every run trains on: cpu (default), cuda, cuda:N")
     from services.security.cli import add_server_security_arguments
 
     add_server_security_arguments(p)
@@ -58,6 +59,7 @@ def start_server(args: argparse.Namespace):  # -> services.learner.server.Learne
         mcap=not args.no_mcap,
         interceptors=interceptors,
         server_credentials=credentials,
+        device=args.device,
     )
 
 

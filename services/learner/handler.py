@@ -159,7 +159,9 @@ class LearnerHandler:
         poll_s: float = 0.5,
         trainer_factory: Callable[..., Any] | None = None,
         max_streams: int = 24,
+        device: str = "cpu",
     ) -> None:
+        self.device = device  # every run trains on the learner's device (cpu, cuda, cuda:N)
         self.root_dir = Path(root_dir).resolve()
         self.data_dir = Path(data_dir).resolve() if data_dir is not None else default_data_dir().resolve()
         self.runs_dir = self.root_dir / "runs"
@@ -232,7 +234,7 @@ class LearnerHandler:
             "dataset": source,
             "steps": spec.steps,
             "seed": spec.seed if spec.seed is not None else 0,
-            "device": "cpu",
+            "device": self.device,
             "threads": 1,
             "noise_sigmas": tuple(float(s) for s in spec.noise_sigmas),
             "overrides": overrides,

@@ -81,6 +81,7 @@ def serve(
     trainer_factory: Callable[..., Any] | None = None,
     interceptors: Sequence[grpc.ServerInterceptor] = (),
     server_credentials: grpc.ServerCredentials | None = None,
+    device: str = "cpu",
 ) -> LearnerServer:
     """Start the learner on ``host:port`` with runs under ``root_dir``; ``metrics_port=None``
     disables the Prometheus endpoint (0 picks a free port). Resumes INTERRUPTED runs.
@@ -90,6 +91,8 @@ def serve(
     """
     import torch
 
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device: {device!r} requested but CUDA is not available")
     torch.set_num_threads(1)  # process-wide: every training thread uses one intra-op thread
     metrics = LearnerMetrics()
     handler = LearnerHandler(
@@ -101,6 +104,7 @@ def serve(
         make_missing_datasets=make_missing_datasets,
         trainer_factory=trainer_factory,
         max_streams=max(1, max_workers - 8),  # streams hold a thread each: keep some for unary calls
+        device=device,
     )
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=max_workers, thread_name_prefix="a2pr-grpc"),
