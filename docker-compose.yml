@@ -7,7 +7,8 @@
 # Every container's command is a command docs/deploy.md documents for a machine without Docker.
 # Published ports bind ${A2PR_BIND_ADDRESS:-127.0.0.1}: only this machine reaches them unless you
 # set A2PR_BIND_ADDRESS (read docs/deploy.md's security note first). No secret lives here.
-# GPU training: docker compose -f docker-compose.yml -f deploy/docker-compose.gpu.yml up --build
+# GPU training: A2PR_TORCH_VARIANT=cuda A2PR_LEARNER_DEVICE=cuda \
+#   docker compose -f docker-compose.yml -f deploy/docker-compose.gpu.yml up --build
 
 x-a2pr-image: &a2pr-image
   image: a2pr:${A2PR_TORCH_VARIANT:-cpu}
@@ -41,6 +42,7 @@ services:
       - --metrics-port=9101
       - --root=/data/runs
       - --data-dir=/data/datasets
+      - --device=${A2PR_LEARNER_DEVICE:-cpu}
     ports:
       - "${A2PR_BIND_ADDRESS:-127.0.0.1}:${A2PR_LEARNER_PORT:-50051}:50051"
     expose:

@@ -105,9 +105,11 @@ def test_gpu_override_is_valid_alone_and_merged() -> None:
     assert set(override["services"]) <= set(merged["services"])
     gpu = merged["services"]["learner"]["deploy"]["resources"]["reservations"]["devices"][0]
     assert gpu["capabilities"] == ["gpu"]
-    assert load_compose(env={**REQUIRED_ENV, "A2PR_TORCH_VARIANT": "cuda"})["services"]["learner"]["build"]["args"] == {
-        "TORCH_VARIANT": "cuda"
-    }
+    gpu_env = {**REQUIRED_ENV, "A2PR_TORCH_VARIANT": "cuda", "A2PR_LEARNER_DEVICE": "cuda"}
+    learner = load_compose(env=gpu_env)["services"]["learner"]
+    assert learner["build"]["args"] == {"TORCH_VARIANT": "cuda"} and learner["image"] == "a2pr:cuda"
+    assert parse_a2pr(command_of(learner)).device == "cuda"
+    assert parse_a2pr(command_of(load_compose()["services"]["learner"])).device == "cpu"
 
 
 def test_the_validator_rejects_a_broken_file(compose: dict[str, Any]) -> None:

@@ -34,7 +34,7 @@ def test_the_copied_files_build_and_install_a_working_package(tmp_path: Path) ->
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     env = {**os.environ, "PYTHONPATH": str(site)}
-    where = subprocess.run([sys.executable, "-c", "import services, a2pr_core, proto; print(services.__file__)"],
+    where = subprocess.run([sys.executable, "-c", "import services, a2pr_core, a2pr.v1; print(services.__file__)"],
                            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
     assert where.returncode == 0 and where.stdout.strip().startswith(str(site)), where.stdout + where.stderr
     r = subprocess.run([sys.executable, "-m", "services.cli.main", "--help"], cwd=tmp_path, env=env,
@@ -43,4 +43,5 @@ def test_the_copied_files_build_and_install_a_working_package(tmp_path: Path) ->
     for command in ("learner", "evaluator", "submit", "up"):
         assert command in r.stdout
     # Package data the services read at run time came along (generated protos, task registry).
-    assert list(site.glob("proto/a2pr/v1/*_pb2.py")) and list(site.glob("proto/a2pr/v1/*.proto"))
+    assert list(site.glob("a2pr/v1/*_pb2.py")) and list(site.glob("a2pr/v1/*.proto"))
+    assert list(site.glob("a2pr_core/data/factory/zoo/*/*.safetensors"))
