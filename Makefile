@@ -1,5 +1,5 @@
 # a2pr: the two commands of the README, and their pieces.
-#   make run   set up (venv + package) and run the main job on the embedded default
+#   make run   set up (venv + package) and run the whole system embedded on this machine
 #   make test  set up and run the test suite (what CI runs, via .ci/run)
 
 PYTHON ?= python3
@@ -17,11 +17,11 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e ".[dev]"
 	touch $(STAMP)
 
-# The main job: a short A2PR training on a small dataset it makes itself, with a progress
-# bar, checkpoints and the final normalized score.
+# The main job, the embedded default: learner (gRPC 127.0.0.1:50051, /metrics :9101) + local Ray
+# evaluators (/metrics :9102) + MCAP, an A2PR run on the multiple-target maze (made if missing),
+# live progress until the run ends, then where the MCAP file and the metrics are.
 run: setup
-	$(BIN)/a2pr train --algo a2pr --task hopper-random --dataset hopper-random --dataset-size 50000 \
-		--steps 5000 --eval-every 2500 --checkpoint-every 2500 --eval-episodes 5 --out runs/quickstart
+	$(BIN)/a2pr up --steps 5000 --checkpoint-every 1000 --eval-every 1000 --exit-when-done
 
 test: setup
 	$(BIN)/python -m pytest -q
@@ -30,4 +30,4 @@ test-slow: setup
 	$(BIN)/python -m pytest -q -m slow
 
 clean:
-	rm -rf runs/quickstart
+	rm -rf runs/learner
