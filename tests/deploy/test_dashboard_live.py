@@ -27,6 +27,16 @@ from tests.deploy.stack import (
 TASK = "hopper-random"
 
 
+def ray_logs(temp_dir: str, lines: int = 15) -> str:
+    """The tails of Ray's GCS and raylet logs under ``temp_dir`` (why a local Ray did not start)."""
+    out = []
+    for f in sorted(Path(temp_dir).glob("session_*/logs/*")):
+        if f.is_file() and f.name.startswith(("gcs_server", "raylet")) and f.stat().st_size:
+            tail = f.read_text(errors="replace").splitlines()[-lines:]
+            out.append(f"--- {f}\n" + "\n".join(tail))
+    return "\n".join(out) or f"(no GCS or raylet log under {temp_dir})"
+
+
 def api(base: str, path: str, **params: str) -> Any:
     url = f"{base}{path}?{urllib.parse.urlencode(params)}"
     with urllib.request.urlopen(url, timeout=10) as r:
@@ -75,7 +85,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
         while "driver" not in ready and "error" not in ready and time.monotonic() < deadline:
             time.sleep(0.2)
         if "error" in ready:
-            raise ready["error"]
+            raise RuntimeError(f"the evaluator did not start: {ready['error']}\n{ray_logs(ray_tmp)}") from ready["error"]
         assert "driver" in ready, "the evaluator's pool did not come up in 120 s"
         eval_port = int(ready["driver"].metrics_url.rsplit(":", 1)[1].split("/")[0])
         learner_port = int(learner.metrics_url.rsplit(":", 1)[1].split("/")[0])
@@ -114,7 +124,8 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
         if started_ray and ray.is_initialized():
             ray.shutdown()
         patch.undo()
-        shutil.rmtree(ray_tmp, ignore_errors=True)
+        if "driver" in ready:  # kept for a look otherwise
+            shutil.rmtree(ray_tmp, ignore_errors=True)
 
 
 def finite_values(result: list[dict[str, Any]]) -> list[float]:
