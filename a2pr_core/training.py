@@ -129,6 +129,12 @@ class Trainer:
 
     # -- resume -----------------------------------------------------------------------------
     def _resume(self) -> None:
+        # Temporaries of writes a crash interrupted (atomic_path: ".NAME.XXXX.tmp"): this run owns
+        # its directory, so any left now are torn and can go.
+        if self.ckpt_dir.is_dir():
+            for torn in self.ckpt_dir.glob(".step_*.tmp"):
+                log.info("removing %s, left by an interrupted checkpoint write", torn)
+                torn.unlink(missing_ok=True)
         for step, path in reversed(list_checkpoints(self.ckpt_dir)):
             try:
                 ckpt = load_checkpoint(path, self.device)

@@ -182,7 +182,8 @@ class LearnerHandler:
         self._lock = threading.RLock()
         self._active: dict[str, _ActiveRun] = {}
         self._telemetry: dict[str, _RunTelemetry] = {}
-        self._closing = threading.Event()
+        self._closing = threading.Event()  # set last in close(): ends the streams
+        self._shutting_down = threading.Event()  # set first in close(): refuses new runs
         self._janitor = threading.Thread(target=self._close_idle_telemetry, name="a2pr-telemetry-janitor", daemon=True)
         self._janitor.start()
 
@@ -282,7 +283,7 @@ class LearnerHandler:
     def start_training(self, spec: TrainingSpec) -> RunInfo:
         resolved = self.validate_spec(spec)
         with self._lock:
-            if self._closing.is_set():
+            if self._shutting_down.is_set() or self._closing.is_set():
                 raise ResourceExhausted("server", "the learner is shutting down")
             active_count = sum(1 for a in self._active.values() if not a.done.is_set())
             if active_count >= self.max_active_runs:
@@ -653,7 +654,7 @@ class LearnerHandler:
     def close(self, timeout: float = 30.0) -> None:
         """Stop every training thread (their runs become INTERRUPTED, to resume on restart),
         end the streams, close telemetry files and the registry."""
-        self._closing.set()
+        self._shutting_down.set()
         with self._lock:
             actives = list(self._active.values())
         for active in actives:
@@ -666,6 +667,11 @@ class LearnerHandler:
                 active.thread.join(max(0.0, deadline - time.monotonic()))
                 if active.thread.is_alive():
                     log.warning("run %s did not stop within %.0f s", active.run_id, timeout)
+        if actives:
+            # The runs have ended: give open streams one more poll to send the final Run event
+            # and the checkpoint written at shutdown, then end every stream.
+            time.sleep(min(2 * self.poll_s, 1.0))
+        self._closing.set()
         with self._lock:
             telemetry = list(self._telemetry.values())
             self._telemetry.clear()

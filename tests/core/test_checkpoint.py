@@ -115,3 +115,12 @@ def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path, hopper_hdf
     for name, net in a.algorithm.networks.items():
         for pa, pb in zip(net.parameters(), b.algorithm.networks[name].parameters()):
             assert torch.equal(pa, pb), name
+
+
+def test_torn_temporaries_are_removed_on_resume(tmp_path, hopper_hdf5):
+    ds = load_dataset(str(hopper_hdf5))
+    Trainer(tiny_config(steps=20), ds, tmp_path / "r").run()
+    torn = tmp_path / "r" / "checkpoints" / ".step_00000040.a2pr.abcd1234.tmp"
+    torn.write_bytes(b"half a checkpoint")
+    resumed = Trainer(tiny_config(steps=40), ds, tmp_path / "r")
+    assert resumed.step == 20 and not torn.exists()
