@@ -8,7 +8,6 @@ the caller's numpy generator, not torch's, so a rollout is a pure function of it
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -93,8 +92,3 @@ class UniformPolicy:
         return rng.uniform(self.low, self.high, size=(obs.shape[0], self.low.shape[0])).astype(
             np.float32
         )
-
-
-def read_json(path: Path) -> dict:
-    with open(path) as fh:
-        return json.load(fh)
