@@ -330,6 +330,9 @@ def write_report(root: Path, profile: Profile, out_md: Path, figures_dir: Path, 
         cmd = f"a2pr suite run {name} --profile {profile.name}"
         rel = os.path.relpath(figures_dir, out_md.parent)
         parts.append(suite_markdown(suite, profile, results, figures_dir, commit, cmd, reps=reps, rel=rel))
+    notes = Path(figures_dir) / "notes.md"  # hand-written findings (why a claim failed, ...)
+    if notes.is_file():
+        parts.append(notes.read_text())
     text = "\n".join(parts)
     with atomic_path(out_md) as tmp:
         tmp.write_text(text)
