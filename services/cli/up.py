@@ -16,6 +16,7 @@ import threading
 import time
 from typing import Any
 
+from services.cli import prometheus_local
 from services.cli.learner import add_server_arguments, install_stop_signals, start_server
 from services.cli.runs import add_spec_arguments, spec_from_args, watch_run
 
@@ -86,7 +87,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     if not args.no_evaluator:
         evaluator = _start_evaluator(args, server.address, stop, evaluator_urls)
     code = 0
+    prometheus = None
     try:
+        prometheus = prometheus_local.start_for_up(args, server)
         if not args.no_submit:
             spec = spec_from_args(args)
             if evaluator is None and not spec.evaluate_in_learner:
@@ -125,6 +128,7 @@ def cmd_up(args: argparse.Namespace) -> int:
             server.wait(stop)
     finally:
         stop.set()
+        prometheus_local.stop(prometheus)
         if evaluator is not None:
             evaluator.join(timeout=30)
         server.stop()
@@ -151,6 +155,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     add_server_arguments(p)
     add_spec_arguments(p, UP_DEFAULTS)
+    prometheus_local.add_arguments(p)
     p.add_argument("--evaluators", type=int, default=2, help="Ray evaluator actors (default: 2)")
     p.add_argument("--ray-address", default=None, help="an existing Ray cluster (default: start a local one)")
     p.add_argument("--evaluator-metrics-port", type=int, default=9102, help="evaluator /metrics port (default: 9102; -1 off)")
