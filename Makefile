@@ -7,7 +7,7 @@ VENV   ?= .venv
 BIN     = $(VENV)/bin
 STAMP   = $(VENV)/.a2pr-installed
 
-.PHONY: setup run test test-slow clean
+.PHONY: setup tools run test test-slow clean
 
 setup: $(STAMP)
 
@@ -23,10 +23,14 @@ $(STAMP): pyproject.toml
 run: setup
 	$(BIN)/a2pr up --steps 5000 --checkpoint-every 1000 --eval-every 1000 --exit-when-done
 
-test: setup
+# Debian's prometheus/promtool and docker-compose for tests/deploy (a no-op when present).
+tools:
+	bash deploy/ci/install-tools.sh
+
+test: setup tools
 	$(BIN)/python -m pytest -q
 
-test-slow: setup
+test-slow: setup tools
 	$(BIN)/python -m pytest -q -m slow
 
 clean:

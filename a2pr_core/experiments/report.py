@@ -277,9 +277,11 @@ def check_claim(suite: Suite, results: list[dict[str, Any]]) -> tuple[str, str]:
 def suite_markdown(suite: Suite, profile: Profile, results: list[dict[str, Any]], figures_dir: Path,
                    commit: str, command: str, reps: int = 2000, rel: str | None = None) -> str:
     rel = rel if rel is not None else figures_dir.name
+    run_commits = sorted({str(r.get("commit", "unknown")) for r in results})
     lines = [f"## `{suite.name}` — {suite.reproduces}", "",
-             f"Profile `{profile.name}`, commit `{commit}`, command `{command}`. "
-             f"{len(results)} runs.", ""]
+             f"Profile `{profile.name}`, command `{command}`. {len(results)} runs"
+             + (f", trained at commit(s) {', '.join(f'`{c}`' for c in run_commits)}" if run_commits else "")
+             + f"; report written at commit `{commit}`.", ""]
     if not results:
         return "\n".join(lines + ["No finished runs yet.", ""])
     verdict, numbers = check_claim(suite, results)

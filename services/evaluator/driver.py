@@ -214,6 +214,9 @@ class EvaluatorDriver:
             self.follows[run.run_id] = follow
         follow.stream_done = False
         log.info("following run %s (%s on %s) from step %d", run.run_id, follow.algorithm, follow.task, follow.next_step)
+        # Counters exist at 0 from the start, so rate()/increase() see their first increment.
+        for counter in (self.metrics.skipped, self.metrics.errors, self.metrics.retries):
+            counter.labels(*follow.labels)
         follow.thread = threading.Thread(target=self._follow_stream, args=(follow,), name=f"follow-{run.run_id}", daemon=True)
         follow.thread.start()
 

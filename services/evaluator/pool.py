@@ -38,12 +38,14 @@ def init_ray(address: str | None = None, num_cpus: int | None = None, temp_dir: 
 
     if ray.is_initialized():
         return
-    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     for k, v in ACTOR_ENV_VARS.items():
         os.environ.setdefault(k, v)
     if address:
         ray.init(address=address, log_to_driver=False)
     else:
+        # A local, one-machine Ray binds 127.0.0.1 only with this; a multi-node cluster must
+        # not have it (nodes would refuse to join), so it is set only here.
+        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
         kwargs: dict[str, Any] = {"num_cpus": num_cpus, "include_dashboard": False, "log_to_driver": False}
         if temp_dir:
             kwargs["_temp_dir"] = temp_dir

@@ -77,6 +77,9 @@ class PrometheusSink:
     def __init__(self, metrics: LearnerMetrics, run_id: str, algorithm: str, task: str) -> None:
         self.m = metrics
         self.labels = {"run": run_id, "algorithm": algorithm, "task": task}
+        # Counters exist at 0 from the start, so rate()/increase() see their first increment.
+        for counter in (metrics.steps, metrics.checkpoints, metrics.skipped):
+            counter.labels(**self.labels)
         self._last_step: int | None = None
         self._written_at: dict[int, float] = {}
         self._lock = threading.Lock()
