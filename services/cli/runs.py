@@ -11,31 +11,15 @@ import time
 from pathlib import Path
 from typing import Any
 
+from a2pr_core.config import ALGORITHMS
 from services.cli.learner import default_address, default_root
-
-
-def _parse_override(text: str) -> tuple[str, Any]:
-    key, sep, raw = text.partition("=")
-    if not sep or not key.strip():
-        raise argparse.ArgumentTypeError(f"--set expects KEY=VALUE, got {text!r}")
-    try:
-        value: Any = json.loads(raw)
-    except ValueError:
-        value = raw
-    return key.strip(), value
-
-
-def _sigmas(text: str) -> list[float]:
-    try:
-        return [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--noise-sigmas expects numbers separated by commas, got {text!r}") from None
+from services.cli.options import parse_override, parse_sigmas
 
 
 def add_spec_arguments(p: argparse.ArgumentParser, defaults: dict[str, Any] | None = None) -> None:
     """StartTraining's fields as options (shared with ``a2pr up``)."""
     d = {"algo": "a2pr", "task": "hopper-medium-replay", "steps": 1_000_000, **(defaults or {})}
-    p.add_argument("--algo", default=d["algo"], help=f"a2pr, td3bc or iql (default: {d['algo']})")
+    p.add_argument("--algo", default=d["algo"], help=f"{', '.join(ALGORITHMS)} (default: {d['algo']})")
     p.add_argument("--task", default=d["task"], help=f"task preset and evaluation env (default: {d['task']})")
     p.add_argument("--dataset", default=d.get("dataset", ""),
                    help="file name in the learner's data dir, or a factory name (default: the task's name)")
@@ -48,9 +32,9 @@ def add_spec_arguments(p: argparse.ArgumentParser, defaults: dict[str, Any] | No
     p.add_argument("--mc-states", type=int, default=d.get("mc_states"),
                    help="initial states for Monte-Carlo true Q (default: 10)")
     p.add_argument("--mc-dataset-states", type=int, default=None, help="dataset states for Monte-Carlo true Q")
-    p.add_argument("--noise-sigmas", type=_sigmas, default=d.get("noise_sigmas", []),
+    p.add_argument("--noise-sigmas", type=parse_sigmas, default=d.get("noise_sigmas", []),
                    help="observation-noise sigmas, e.g. 0.1,1.0")
-    p.add_argument("--set", dest="overrides", action="append", type=_parse_override, default=[],
+    p.add_argument("--set", dest="overrides", action="append", type=parse_override, default=[],
                    metavar="KEY=VALUE", help="override a hyperparameter, e.g. --set w2=0.4 --set variant=paper")
     p.add_argument("--evaluate-in-learner", action="store_true",
                    help="also evaluate inside the learner's training thread (without evaluators)")

@@ -10,24 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from a2pr_core.config import ALGORITHMS, ConfigError, TrainConfig
-
-
-def _parse_override(text: str) -> tuple[str, Any]:
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"--set expects KEY=VALUE, got {text!r}")
-    key, raw = text.split("=", 1)
-    try:
-        value: Any = json.loads(raw)
-    except ValueError:
-        value = raw
-    return key.strip(), value
-
-
-def _sigmas(text: str) -> list[float]:
-    try:
-        return [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--noise-sigmas expects numbers separated by commas, got {text!r}") from None
+from services.cli.options import parse_override, parse_sigmas
 
 
 def _seed_list(text: str) -> list[int]:
@@ -67,8 +50,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--log-every", type=int, default=1000, help="average and log losses every N steps")
     p.add_argument("--mc-states", type=int, default=10, help="initial states for Monte-Carlo true Q (default: 10)")
     p.add_argument("--mc-dataset-states", type=int, default=0, help="dataset states (qpos/qvel) for Monte-Carlo true Q")
-    p.add_argument("--noise-sigmas", type=_sigmas, default=[], help="observation-noise sigmas, e.g. 0.1,1.0")
-    p.add_argument("--set", dest="overrides", action="append", type=_parse_override, default=[],
+    p.add_argument("--noise-sigmas", type=parse_sigmas, default=[], help="observation-noise sigmas, e.g. 0.1,1.0")
+    p.add_argument("--set", dest="overrides", action="append", type=parse_override, default=[],
                    metavar="KEY=VALUE", help="override a hyperparameter, e.g. --set alpha=2.5 --set variant=paper")
     p.add_argument("--out", type=Path, default=None, help="output directory (default: runs/<algo>-<task>-s<seed>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
