@@ -193,6 +193,7 @@ def service_latency(actors: int, steps: int) -> dict[str, Any]:
     checkpoint being written to its results being reported."""
     import h5py
     from services.evaluator.driver import run_evaluator
+    from a2pr_core.data.factory.smoke import random_hopper_arrays
     from services.evaluator.pool import EvaluatorPool
     from services.learner.client import LearnerClient
     from services.learner.server import serve
@@ -201,7 +202,7 @@ def service_latency(actors: int, steps: int) -> dict[str, Any]:
         data_dir = Path(tmp) / "data"
         data_dir.mkdir()
         with h5py.File(data_dir / "tiny-hopper.hdf5", "w") as f:
-            for k, v in _tiny_hopper().items():
+            for k, v in random_hopper_arrays(600, 0, horizon=50).items():
                 f[k] = v
         server = serve(port=0, root_dir=Path(tmp) / "root", metrics_port=None, data_dir=data_dir, mcap=False)
         pool = EvaluatorPool(actors)
@@ -248,36 +249,6 @@ def service_latency(actors: int, steps: int) -> dict[str, Any]:
             client.close()
             pool.close()
             server.stop()
-
-
-def _tiny_hopper(n: int = 600, seed: int = 0) -> dict[str, np.ndarray]:
-    import gymnasium as gym
-
-    env = gym.make("Hopper-v5")
-    rng = np.random.default_rng(seed)
-    keys = ("observations", "actions", "rewards", "terminals", "timeouts")
-    out: dict[str, list[Any]] = {k: [] for k in keys}
-    obs, _ = env.reset(seed=seed)
-    t = 0
-    for _ in range(n):
-        act = rng.uniform(-1, 1, 3).astype(np.float32)
-        nxt, r, term, trunc, _ = env.step(act)
-        t += 1
-        timeout = bool(trunc or t >= 50) and not term
-        for k, v in zip(keys, (obs, act, r, term, timeout)):
-            out[k].append(v)
-        obs = nxt
-        if term or timeout:
-            obs, _ = env.reset()
-            t = 0
-    env.close()
-    arrays = {k: np.asarray(v) for k, v in out.items()}
-    for k in ("observations", "actions", "rewards"):
-        arrays[k] = arrays[k].astype(np.float32)
-    arrays["terminals"] = arrays["terminals"].astype(bool)
-    arrays["timeouts"] = arrays["timeouts"].astype(bool)
-    arrays["timeouts"][-1] = True
-    return arrays
 
 
 def cmd_bench_eval(args: argparse.Namespace) -> int:

@@ -58,30 +58,13 @@ def _percentiles(values: list[float]) -> dict[str, float | int]:
 
 def _make_dataset(path: Path, n: int, seed: int = 0) -> None:
     """Random-action Hopper-v5 transitions in D4RL layout."""
-    import gymnasium as gym
     import h5py
 
-    env = gym.make("Hopper-v5")
-    rng = np.random.default_rng(seed)
-    cols: dict[str, list[Any]] = {k: [] for k in ("observations", "actions", "rewards", "terminals", "timeouts")}
-    obs, _ = env.reset(seed=seed)
-    t = 0
-    for _ in range(n):
-        act = rng.uniform(-1, 1, 3).astype(np.float32)
-        nxt, r, term, trunc, _ = env.step(act)
-        t += 1
-        timeout = bool(trunc or t >= 100) and not term
-        for k, v in zip(cols, (obs, act, r, term, timeout)):
-            cols[k].append(v)
-        obs = nxt
-        if term or timeout:
-            obs, _ = env.reset()
-            t = 0
-    env.close()
-    cols["timeouts"][-1] = True
+    from a2pr_core.data.factory.smoke import random_hopper_arrays
+
     with h5py.File(path, "w") as f:
-        for k, v in cols.items():
-            f[k] = np.asarray(v, dtype=bool if k in ("terminals", "timeouts") else np.float32)
+        for k, v in random_hopper_arrays(n, seed, horizon=100).items():
+            f[k] = v
 
 
 class _Learner:

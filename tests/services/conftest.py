@@ -9,36 +9,12 @@ import h5py
 import numpy as np
 import pytest
 
+from a2pr_core.data.factory.smoke import random_hopper_arrays
+
 
 def tiny_hopper_arrays(n: int = 600, seed: int = 0, horizon: int = 50) -> dict[str, np.ndarray]:
     """Random-action Hopper-v5 transitions in D4RL layout (float32 arrays, bool flags)."""
-    import gymnasium as gym
-
-    env = gym.make("Hopper-v5")
-    rng = np.random.default_rng(seed)
-    keys = ("observations", "actions", "rewards", "terminals", "timeouts")
-    out: dict[str, list] = {k: [] for k in keys}
-    obs, _ = env.reset(seed=seed)
-    t = 0
-    for _ in range(n):
-        act = rng.uniform(-1, 1, 3).astype(np.float32)
-        nxt, r, term, trunc, _ = env.step(act)
-        t += 1
-        timeout = bool(trunc or t >= horizon) and not term
-        for k, v in zip(keys, (obs, act, r, term, timeout)):
-            out[k].append(v)
-        obs = nxt
-        if term or timeout:
-            obs, _ = env.reset()
-            t = 0
-    env.close()
-    arrays = {k: np.asarray(v) for k, v in out.items()}
-    for k in ("observations", "actions", "rewards"):
-        arrays[k] = arrays[k].astype(np.float32)
-    arrays["terminals"] = arrays["terminals"].astype(bool)
-    arrays["timeouts"] = arrays["timeouts"].astype(bool)
-    arrays["timeouts"][-1] = True
-    return arrays
+    return random_hopper_arrays(n, seed, horizon)
 
 
 @pytest.fixture(scope="session")
