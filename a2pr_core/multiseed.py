@@ -11,17 +11,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import threading
-import time
 from collections.abc import Sequence
 from pathlib import Path
 
-import torch
-
 from a2pr_core.checkpoint import list_checkpoints
-from a2pr_core.config import TrainConfig, config_to_dict
+from a2pr_core.config import TrainConfig
 from a2pr_core.data.dataset import Dataset
 from a2pr_core.stacked import StackedAlgorithm
-from a2pr_core.training import TrainingCallbacksBase, Trainer, TrainResult
+from a2pr_core.training import MetricsWindow, TrainingCallbacksBase, Trainer, TrainResult
 
 
 class MultiSeedTrainer:
@@ -66,10 +63,7 @@ class MultiSeedTrainer:
     def run(self, stop_event: threading.Event | None = None) -> list[TrainResult]:
         cfg = self.config
         for t in self.trainers:
-            t.out_dir.mkdir(parents=True, exist_ok=True)
-            (t.out_dir / "config.json").write_text(json.dumps(
-                {"train": config_to_dict(t.config), "algo": config_to_dict(t.algo_config), "env_id": t.env_id},
-                indent=2))
+            t.write_config()
         bar = None
         if self.progress:
             from tqdm import tqdm
@@ -77,9 +71,7 @@ class MultiSeedTrainer:
             bar = tqdm(total=cfg.steps, initial=self.step, unit="step", dynamic_ncols=True,
                        desc=f"{cfg.algo} {cfg.task} seeds {','.join(map(str, self.seeds))}")
         buffer = self.trainers[0].buffer
-        sums: dict[str, torch.Tensor] = {}
-        counts: dict[str, int] = {}
-        window_start, window_step = time.perf_counter(), self.step
+        window = MetricsWindow(self.step)
         last_ckpt: list[Path | None] = [None] * len(self.trainers)
         stopped = False
         files = [(t.out_dir / "metrics.jsonl").open("a") for t in self.trainers]
@@ -88,24 +80,14 @@ class MultiSeedTrainer:
                 if stop_event is not None and stop_event.is_set():
                     stopped = True
                     break
-                out = self.stacked.update(self.stacked.sample(buffer))
+                window.add(self.stacked.update(self.stacked.sample(buffer)))
                 self.step += 1
-                for k, v in out.items():
-                    if k in sums:
-                        sums[k] = sums[k] + v
-                        counts[k] += 1
-                    else:
-                        sums[k], counts[k] = v, 1
                 if bar is not None:
                     bar.update(1)
                 final = self.step == cfg.steps
                 if self.step % cfg.log_every == 0 or final:
-                    now = time.perf_counter()
-                    rate = (self.step - window_step) / max(now - window_start, 1e-9)
-                    window_start, window_step = now, self.step
+                    sums, counts, rate = window.close(self.step)
                     per_seed = {k: (v / counts[k]).tolist() for k, v in sums.items()}  # the one sync per window
-                    sums.clear()
-                    counts.clear()
                     for i, (t, fh) in enumerate(zip(self.trainers, files)):
                         metrics = {k: float(v[i]) for k, v in per_seed.items()}
                         metrics["steps_per_second"] = rate

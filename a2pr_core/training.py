@@ -81,6 +81,32 @@ def environment_info(env_id: str) -> tuple[int, int, float]:
         env.close()
 
 
+class MetricsWindow:
+    """Sums of the update's metric tensors between two logs: adding never syncs the device;
+    ``close`` hands over the sums, their counts and the steps/s of the window, and starts anew."""
+
+    def __init__(self, step: int) -> None:
+        self.sums: dict[str, torch.Tensor] = {}
+        self.counts: dict[str, int] = {}
+        self._start, self._step = time.perf_counter(), step
+
+    def add(self, out: dict[str, torch.Tensor]) -> None:
+        for k, v in out.items():
+            if k in self.sums:
+                self.sums[k] = self.sums[k] + v
+                self.counts[k] += 1
+            else:
+                self.sums[k], self.counts[k] = v, 1
+
+    def close(self, step: int) -> tuple[dict[str, torch.Tensor], dict[str, int], float]:
+        now = time.perf_counter()
+        rate = (step - self._step) / max(now - self._start, 1e-9)
+        sums, counts = self.sums, self.counts
+        self.sums, self.counts = {}, {}
+        self._start, self._step = now, step
+        return sums, counts, rate
+
+
 class Trainer:
     """Train one algorithm on one dataset, evaluate on the task's environment, checkpoint."""
 
@@ -167,19 +193,13 @@ class Trainer:
 
     def run(self, stop_event: threading.Event | None = None) -> TrainResult:
         cfg = self.config
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        with atomic_path(self.out_dir / "config.json") as tmp:
-            tmp.write_text(json.dumps(
-                {"train": config_to_dict(cfg), "algo": config_to_dict(self.algo_config), "env_id": self.env_id}, indent=2
-            ))
+        self.write_config()
         bar = None
         if self.progress:
             from tqdm import tqdm
 
             bar = tqdm(total=cfg.steps, initial=self.step, unit="step", dynamic_ncols=True, desc=f"{cfg.algo} {cfg.task}")
-        sums: dict[str, torch.Tensor] = {}
-        counts: dict[str, int] = {}
-        window_start, window_step = time.perf_counter(), self.step
+        window = MetricsWindow(self.step)
         last_ckpt: Path | None = None
         stopped = False
         metrics_file = (self.out_dir / "metrics.jsonl").open("a")
@@ -189,24 +209,15 @@ class Trainer:
                     stopped = True
                     break
                 batch = self.buffer.sample(self.algorithm.config.batch_size, self.algorithm.generator)
-                out = self.algorithm.update(batch)
+                window.add(self.algorithm.update(batch))
                 self.step += 1
-                for k, v in out.items():
-                    if k in sums:
-                        sums[k] = sums[k] + v
-                        counts[k] += 1
-                    else:
-                        sums[k], counts[k] = v, 1
                 if bar is not None:
                     bar.update(1)
                 final = self.step == cfg.steps
                 if self.step % cfg.log_every == 0 or final:
-                    now = time.perf_counter()
+                    sums, counts, rate = window.close(self.step)
                     metrics = {k: float(sums[k]) / counts[k] for k in sums}  # the one sync per window
-                    metrics["steps_per_second"] = (self.step - window_step) / max(now - window_start, 1e-9)
-                    window_start, window_step = now, self.step
-                    sums.clear()
-                    counts.clear()
+                    metrics["steps_per_second"] = rate
                     metrics_file.write(json.dumps({"step": self.step, **metrics}) + "\n")
                     metrics_file.flush()
                     for cb in self.callbacks:
@@ -228,6 +239,15 @@ class Trainer:
         if last_ckpt is None and list_checkpoints(self.ckpt_dir):
             last_ckpt = list_checkpoints(self.ckpt_dir)[-1][1]
         return TrainResult(self.step, stopped, last_ckpt, list(self.evaluations))
+
+    def write_config(self) -> None:
+        """``OUT/config.json``: the resolved train and algorithm configs and the env (atomic)."""
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        with atomic_path(self.out_dir / "config.json") as tmp:
+            tmp.write_text(json.dumps(
+                {"train": config_to_dict(self.config), "algo": config_to_dict(self.algo_config), "env_id": self.env_id},
+                indent=2,
+            ))
 
     def _postfix(self, metrics: dict[str, float]) -> dict[str, str]:
         post: dict[str, str] = {}
