@@ -60,6 +60,9 @@ _RUN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 _DATASET_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+-]{0,254}")
 _DATASET_SUFFIXES = (".hdf5", ".h5", ".npz")
 
+# Registers a function to call when a stream's caller goes away (gRPC: ``context.add_callback``).
+OnEnd = Callable[[Callable[[], None]], object] | None
+
 
 class LearnerError(Exception):
     """A request the learner refuses; ``field`` names the offending request field."""
@@ -523,19 +526,36 @@ class LearnerHandler:
                 self.metrics.watchers.dec()
 
     def watch_run(
-        self, run_id: str, include_history: bool = False, is_active: Callable[[], bool] = lambda: True
+        self,
+        run_id: str,
+        include_history: bool = False,
+        is_active: Callable[[], bool] = lambda: True,
+        on_end: OnEnd = None,
     ) -> Iterator[RunEvent]:
-        """The run's snapshot, optionally its recorded results, then its live events until it ends."""
+        """The run's snapshot, optionally its recorded results, then its live events until it ends.
+
+        ``is_active`` says whether the caller is still there; ``on_end`` (gRPC's
+        ``context.add_callback``) registers a function to call when it goes away, which wakes
+        the stream at once instead of at its next poll, so a cancelled stream frees its slot
+        immediately.
+        """
         self._get(run_id)
         with self._lock:
             active = self._active.get(run_id)
         with self._stream_slot():
-            yield from self._watch(run_id, active, include_history, is_active)
+            yield from self._watch(run_id, active, include_history, is_active, on_end)
 
     def _watch(
-        self, run_id: str, active: _ActiveRun | None, include_history: bool, is_active: Callable[[], bool]
+        self,
+        run_id: str,
+        active: _ActiveRun | None,
+        include_history: bool,
+        is_active: Callable[[], bool],
+        on_end: OnEnd,
     ) -> Iterator[RunEvent]:
         sub = active.events.subscribe() if active is not None else None
+        if sub is not None and on_end is not None:
+            on_end(sub.wake)
         try:
             yield RunEvent(run=self.get_run(run_id))
             if include_history:
@@ -560,13 +580,17 @@ class LearnerHandler:
         existing_only: bool = False,
         latest_only: bool = False,
         is_active: Callable[[], bool] = lambda: True,
+        on_end: OnEnd = None,
     ) -> Iterator[CheckpointChunk]:
-        """The run's checkpoint files with step >= from_step as chunks (see learner.proto)."""
+        """The run's checkpoint files with step >= from_step as chunks (see learner.proto);
+        ``is_active`` and ``on_end`` as in ``watch_run``."""
         run = self._get(run_id)
         _check_int("from_step", from_step, minimum=0, maximum=self.max_steps)
         ckpt_dir = self.run_dir(run_id) / "checkpoints"
         with self._lock:
             active = self._active.get(run_id)
+        if active is not None and on_end is not None:
+            on_end(active.checkpoints.notify)  # a spurious wake only re-reads the directory
         sent_up_to = from_step - 1
         generation = -1
         with self._stream_slot():

@@ -90,7 +90,9 @@ class LearnerServicer(learner_pb2_grpc.LearnerServicer):
 
     @_stream
     def WatchRun(self, request: learner_pb2.WatchRunRequest, context: grpc.ServicerContext) -> Iterator[learner_pb2.RunEvent]:
-        for event in self.handler.watch_run(request.run_id, request.include_history, context.is_active):
+        for event in self.handler.watch_run(
+            request.run_id, request.include_history, context.is_active, context.add_callback
+        ):
             yield serde.run_event_to_proto(event)
 
     @_stream
@@ -98,7 +100,8 @@ class LearnerServicer(learner_pb2_grpc.LearnerServicer):
         self, request: learner_pb2.StreamCheckpointsRequest, context: grpc.ServicerContext
     ) -> Iterator[learner_pb2.CheckpointChunk]:
         chunks = self.handler.stream_checkpoints(
-            request.run_id, request.from_step, request.existing_only, request.latest_only, context.is_active
+            request.run_id, request.from_step, request.existing_only, request.latest_only, context.is_active,
+            context.add_callback,
         )
         for chunk in chunks:
             yield serde.checkpoint_chunk_to_proto(chunk)

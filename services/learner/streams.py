@@ -28,6 +28,7 @@ class Subscription:
         self._cond = threading.Condition()
         self._dropped = 0
         self._closed = False
+        self._woken = False
 
     def put(self, event: RunEvent) -> None:
         with self._cond:
@@ -43,13 +44,19 @@ class Subscription:
             self._closed = True
             self._cond.notify_all()
 
+    def wake(self) -> None:
+        """End the current and every later ``get`` wait at once (the watcher went away)."""
+        with self._cond:
+            self._woken = True
+            self._cond.notify_all()
+
     def get(self, timeout: float) -> tuple[list[RunEvent], int, bool]:
         """Wait up to ``timeout`` for events; returns (events, dropped since last get, closed).
 
         ``closed`` is true only once the queue is drained and the publisher has closed it.
         """
         with self._cond:
-            if not self._queue and not self._closed:
+            if not self._queue and not self._closed and not self._woken:
                 self._cond.wait(timeout)
             events = list(self._queue)
             self._queue.clear()

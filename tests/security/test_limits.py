@@ -84,6 +84,27 @@ def test_deadlines_end_streams_and_free_them_on_the_server(blocking_learner) -> 
         time.sleep(0.2)
 
 
+def test_a_cancelled_stream_frees_its_slot_at_once_not_at_its_next_poll(blocking_learner) -> None:
+    """With a 60 s poll, only the cancellation callback can end the server's wait in time."""
+    stub = _stub(blocking_learner)
+    blocking_learner.handler.poll_s = 60.0
+    run = stub.StartTraining(learner_pb2.StartTrainingRequest(spec=SPEC), timeout=30)
+    for open_call in (lambda: stub.WatchRun(learner_pb2.WatchRunRequest(run_id=run.run_id), timeout=120),
+                      lambda: stub.StreamCheckpoints(learner_pb2.StreamCheckpointsRequest(run_id=run.run_id),
+                                                     timeout=120)):
+        call = open_call()
+        deadline = time.monotonic() + 10
+        while _gauge(blocking_learner, "a2pr_learner_watchers") != 1:  # the server is waiting in it
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        time.sleep(0.3)
+        call.cancel()
+        started = time.monotonic()
+        while _gauge(blocking_learner, "a2pr_learner_watchers") != 0:
+            assert time.monotonic() - started < 5, "a cancelled stream held its slot until its poll timed out"
+            time.sleep(0.05)
+
+
 def test_streams_past_the_limit_are_refused_and_unary_calls_still_get_through(blocking_learner) -> None:
     stub = _stub(blocking_learner)
     run = stub.StartTraining(learner_pb2.StartTrainingRequest(spec=SPEC), timeout=30)
