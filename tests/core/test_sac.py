@@ -35,12 +35,12 @@ def test_sac_variant_trains_and_tunes_temperature():
 
     data = Batch(torch.randn(64, 5, generator=g), torch.rand(64, 2, generator=g) * 2 - 1, torch.randn(64, 1, generator=g),
                  torch.randn(64, 5, generator=g), torch.zeros(64, 1))
-    t0 = float(alg.networks["temperature"].value())
+    t0 = float(alg.networks["temperature"].value().detach())
     for _ in range(20):
         m = alg.update(data)
     assert {"actor_loss", "temperature", "entropy", "vae_loss", "value_loss"} <= set(m)
     assert all(np.isfinite(float(v)) for v in m.values())
-    assert float(alg.networks["temperature"].value()) != t0
+    assert float(alg.networks["temperature"].value().detach()) != t0
     with pytest.raises(ConfigError, match="init_temperature"):
         resolve_algo_config("a2pr_sac", None, {"init_temperature": 0})
 
