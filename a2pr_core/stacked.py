@@ -206,8 +206,7 @@ class StackedAlgorithm:
         idx = torch.stack([
             torch.randint(0, buffer.size, (b,), device=buffer.device, generator=a.generator) for a in self.algorithms
         ])
-        return Batch(buffer.observations[idx], buffer.actions[idx], buffer.rewards[idx],
-                     buffer.next_observations[idx], buffer.dones[idx])
+        return buffer.gather(idx)
 
     def update(self, batch: Batch) -> Metrics:
         """One gradient step of every seed; metrics are ``(S,)`` tensors (seed i at index i)."""

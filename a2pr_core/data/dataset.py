@@ -166,28 +166,64 @@ class Batch(NamedTuple):
     dones: torch.Tensor
 
 
+_FILL_ROWS = 1 << 16
+
+
 class TransitionBuffer:
-    """The dataset as device tensors (observations already normalized) with O(batch) sampling:
-    the cost of a sample does not grow with the dataset."""
+    """The dataset as one device tensor (observations already normalized) with O(batch)
+    sampling.
+
+    Each transition is one row ``[obs | action | next_obs | reward | done]`` (float32), so a
+    sampled index costs one gather of one contiguous row rather than five scattered reads: on a
+    2M-transition dataset, where every row is a cache miss, a batch of 256 costs half as much
+    (``a2pr bench train``'s ``dataset_size`` figures). The batch's fields are column views of
+    the gathered rows.
+    """
 
     def __init__(self, dataset: Dataset, normalizer: ObservationNormalizer, device: torch.device) -> None:
-        def t(x: np.ndarray) -> torch.Tensor:
-            return torch.as_tensor(np.ascontiguousarray(x), device=device)
-
-        self.observations = t(normalizer.normalize(dataset.observations))
-        self.next_observations = t(normalizer.normalize(dataset.next_observations))
-        self.actions = t(dataset.actions)
-        self.rewards = t(dataset.rewards.reshape(-1, 1))
-        self.dones = t(dataset.terminals.astype(np.float32).reshape(-1, 1))
-        self.size = len(dataset)
+        n, obs_dim = dataset.observations.shape
+        act_dim = dataset.actions.shape[1]
+        o, a = slice(0, obs_dim), slice(obs_dim, obs_dim + act_dim)
+        o2 = slice(a.stop, a.stop + obs_dim)
+        self._fields = (o, a, slice(o2.stop, o2.stop + 1), o2, slice(o2.stop + 1, o2.stop + 2))
+        rows = np.empty((n, o2.stop + 2), dtype=np.float32)
+        for i in range(0, n, _FILL_ROWS):  # in blocks: no dataset-sized temporary
+            j = slice(i, min(i + _FILL_ROWS, n))
+            rows[j, o] = normalizer.normalize(dataset.observations[j])
+            rows[j, a] = dataset.actions[j]
+            rows[j, o2] = normalizer.normalize(dataset.next_observations[j])
+            rows[j, o2.stop] = dataset.rewards[j].reshape(-1)
+            rows[j, o2.stop + 1] = dataset.terminals[j].reshape(-1)
+        self.rows = torch.as_tensor(rows, device=device)
+        self.size = n
         self.device = device
+
+    # Whole-dataset column views (the same order as ``Batch``'s fields).
+    @property
+    def observations(self) -> torch.Tensor:
+        return self.rows[:, self._fields[0]]
+
+    @property
+    def actions(self) -> torch.Tensor:
+        return self.rows[:, self._fields[1]]
+
+    @property
+    def rewards(self) -> torch.Tensor:
+        return self.rows[:, self._fields[2]]
+
+    @property
+    def next_observations(self) -> torch.Tensor:
+        return self.rows[:, self._fields[3]]
+
+    @property
+    def dones(self) -> torch.Tensor:
+        return self.rows[:, self._fields[4]]
+
+    def gather(self, idx: torch.Tensor) -> Batch:
+        """The transitions at ``idx`` (any shape: ``(B,)``, or ``(S, B)`` for stacked seeds)."""
+        rows = self.rows[idx]
+        return Batch(*(rows[..., f] for f in self._fields))
 
     def sample(self, batch_size: int, generator: torch.Generator) -> Batch:
         idx = torch.randint(0, self.size, (batch_size,), device=self.device, generator=generator)
-        return Batch(
-            self.observations[idx],
-            self.actions[idx],
-            self.rewards[idx],
-            self.next_observations[idx],
-            self.dones[idx],
-        )
+        return self.gather(idx)

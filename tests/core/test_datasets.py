@@ -7,6 +7,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+import torch
 
 from a2pr_core.data import DatasetError, DatasetNotFound, load_dataset, load_dataset_file
 from a2pr_core.data.loaders import qlearning_arrays
@@ -130,3 +131,25 @@ def test_minari_dataset_written_by_datacollector(tmp_path, monkeypatch):
     assert np.array_equal(ds.observations[1], ds.next_observations[0])
     with pytest.raises(DatasetNotFound):
         load_dataset("minari:a2prtest/nope-v0")
+
+
+def test_transition_buffer_rows_hold_each_transition_and_batches_are_its_fields():
+    from a2pr_core.bench import synthetic_dataset
+    from a2pr_core.data.dataset import ObservationNormalizer, TransitionBuffer
+
+    ds = synthetic_dataset(300, 5, 2)
+    ds.terminals[::7] = True
+    norm = ObservationNormalizer.from_observations(ds.observations)
+    buf = TransitionBuffer(ds, norm, torch.device("cpu"))
+    assert buf.size == 300 and buf.rows.shape == (300, 5 + 2 + 5 + 2) and buf.rows.dtype == torch.float32
+    gen = torch.Generator().manual_seed(3)
+    batch = buf.sample(64, gen)
+    idx = torch.randint(0, 300, (64,), generator=torch.Generator().manual_seed(3)).numpy()  # the same draw
+    np.testing.assert_array_equal(batch.observations.numpy(), norm.normalize(ds.observations[idx]))
+    np.testing.assert_array_equal(batch.next_observations.numpy(), norm.normalize(ds.next_observations[idx]))
+    np.testing.assert_array_equal(batch.actions.numpy(), ds.actions[idx])
+    np.testing.assert_array_equal(batch.rewards.numpy(), ds.rewards[idx].reshape(-1, 1))
+    np.testing.assert_array_equal(batch.dones.numpy(), ds.terminals[idx].reshape(-1, 1).astype(np.float32))
+    stacked = buf.gather(torch.as_tensor(np.stack([idx, idx[::-1].copy()])))  # (S, B) indices
+    assert stacked.observations.shape == (2, 64, 5) and stacked.rewards.shape == (2, 64, 1)
+    np.testing.assert_array_equal(stacked.actions[1].numpy(), ds.actions[idx[::-1]])

@@ -30,8 +30,7 @@ def buffer64() -> TransitionBuffer:
     """A small buffer in float64, so that rounding cannot flip an advantage indicator."""
     ds = synthetic_dataset(500, OBS, ACT)
     buf = TransitionBuffer(ds, ObservationNormalizer.from_observations(ds.observations), torch.device("cpu"))
-    for name in ("observations", "next_observations", "actions", "rewards", "dones"):
-        setattr(buf, name, getattr(buf, name).double())
+    buf.rows = buf.rows.double()  # every field is a column view of the rows
     return buf
 
 
