@@ -47,7 +47,7 @@ def cmd_list(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from a2pr_core.experiments.runner import run_suite
+    from a2pr_core.experiments.runner import cell_dir, is_done, run_suite
     from a2pr_core.experiments.suites import get_profile, get_suite
 
     try:
@@ -64,7 +64,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         cells = [replace(c, steps=args.steps) for c in cells]
     from tqdm import tqdm
 
-    bar = tqdm(total=len(cells), unit="run", desc=f"suite {suite.name}")
+    finished = sum(is_done(cell_dir(args.root, suite, profile, c)) for c in cells)  # resumed: counted as done
+    bar = tqdm(total=len(cells), initial=finished, unit="run", desc=f"suite {suite.name}")
 
     def done(cell, res):
         bar.update(1)

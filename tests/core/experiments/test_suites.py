@@ -46,7 +46,7 @@ def test_mean_se_and_table_by_hand():
     assert table[("t", "a")]["best"] == pytest.approx(35.0)
 
 
-def test_tiny_maze_suite_runs_resumes_and_reports(tmp_path, monkeypatch):
+def test_tiny_maze_suite_runs_resumes_and_reports(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("A2PR_DATA_DIR", str(tmp_path / "data"))
     suite = get_suite("maze")
     profile = replace(PROFILES["quick"], steps=200, seeds=(0,), dataset_size=3000, eval_every=100,
@@ -73,3 +73,12 @@ def test_tiny_maze_suite_runs_resumes_and_reports(tmp_path, monkeypatch):
         assert f"docs/results/{fig}" in text
     traj = json.loads((tmp_path / "suites" / "maze" / "quick" / "a2pr" / "maze" / "s0" / "trajectories.json").read_text())
     assert len(traj["trajectories"]) == len(traj["goals"]) == 20
+    # The CLI on the same root: both cells count as finished from the start, nothing reruns.
+    from services.cli.main import main
+
+    capsys.readouterr()
+    assert main(["suite", "run", "maze", "--steps", "200", "--seeds", "0", "--root", str(tmp_path / "suites")]) == 0
+    captured = capsys.readouterr()
+    assert "2/2 runs finished" in captured.out and "2/2" in captured.err  # the bar starts at the finished count
+    for r in again:
+        assert (tmp_path / "suites" / "maze" / "quick" / r["arm"] / "maze" / "s0" / "result.json").stat().st_mtime_ns == marker[r["arm"]]
