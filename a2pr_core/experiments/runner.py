@@ -73,20 +73,13 @@ def maze_trajectories(checkpoint: Path, seed: int, episodes: int = MAZE_TRAJECTO
             "trajectories": [list(r.trajectory) for r in results]}
 
 
-def run_cell(cell: Cell, out: Path, data_dir: Path | None, record_trajectories: bool, progress: bool = False) -> dict[str, Any]:
-    from a2pr_core.data import load_dataset
-    from a2pr_core.training import Trainer
-
-    cfg = cell.train_config()
-    start = time.time()
-    dataset = load_dataset(cfg.dataset_name, data_dir=data_dir, size=cell.profile.dataset_size)
-    trainer = Trainer(cfg, dataset, out, progress=progress)
-    result = trainer.run()
+def _finish_cell(cell: Cell, out: Path, result: Any, dataset_size: int, start: float, record_trajectories: bool) -> dict[str, Any]:
+    """Summarize a trained cell into ``result.json`` (written last: its presence marks the cell done)."""
     evals = [json.loads(x) for x in (out / "evals.jsonl").read_text().splitlines() if x.strip()]
     summary = {
         "suite": cell.suite, "arm": cell.arm.label, "algo": cell.arm.algo, "task": cell.task,
         "seed": cell.seed, "steps": result.final_step, "profile": cell.profile.name,
-        "overrides": dict(cell.arm.overrides), "dataset_size": len(dataset),
+        "overrides": dict(cell.arm.overrides), "dataset_size": dataset_size,
         "wall_seconds": time.time() - start, "commit": git_commit(), **_summary(evals),
     }
     if record_trajectories and result.checkpoint is not None:
@@ -98,17 +91,63 @@ def run_cell(cell: Cell, out: Path, data_dir: Path | None, record_trajectories: 
     return summary
 
 
-def _run_cell_job(args: tuple[dict[str, Any], str, str | None, bool]) -> dict[str, Any]:
-    cell_dict, out, data_dir, record = args
-    from a2pr_core.experiments.suites import Arm, Cell, Profile
+def run_cell(cell: Cell, out: Path, data_dir: Path | None, record_trajectories: bool, progress: bool = False) -> dict[str, Any]:
+    from a2pr_core.data import load_dataset
+    from a2pr_core.training import Trainer
+
+    cfg = cell.train_config()
+    start = time.time()
+    dataset = load_dataset(cfg.dataset_name, data_dir=data_dir, size=cell.profile.dataset_size)
+    result = Trainer(cfg, dataset, out, progress=progress).run()
+    return _finish_cell(cell, out, result, len(dataset), start, record_trajectories)
+
+
+def run_stacked(cells: Sequence[Cell], outs: Sequence[Path], data_dir: Path | None, record_trajectories: bool) -> list[dict[str, Any]]:
+    """Cells that differ only in their seed, trained together (``MultiSeedTrainer``: stacked
+    parameters, each seed exactly its single-seed run up to float rounding). Seeds that would
+    resume from different steps are run one at a time instead."""
+    from a2pr_core.data import load_dataset
+    from a2pr_core.multiseed import MultiSeedTrainer
+
+    cfg = cells[0].train_config()
+    start = time.time()
+    dataset = load_dataset(cfg.dataset_name, data_dir=data_dir, size=cells[0].profile.dataset_size)
+    try:
+        trainer = MultiSeedTrainer(cfg, [c.seed for c in cells], dataset, list(outs))
+    except ValueError as exc:  # different resume points
+        log.info("%s: %s; running the seeds one at a time", cells[0].key, exc)
+        return [run_cell(c, o, data_dir, record_trajectories) for c, o in zip(cells, outs)]
+    results = trainer.run()
+    return [_finish_cell(c, o, r, len(dataset), start, record_trajectories) for c, o, r in zip(cells, outs, results)]
+
+
+def seed_groups(cells: Sequence[Cell]) -> list[list[Cell]]:
+    """Cells grouped by everything but the seed (arm, task, steps), in first-seen order."""
+    groups: dict[tuple[Any, ...], list[Cell]] = {}
+    for c in cells:
+        groups.setdefault((c.arm, c.task, c.steps, c.noise_sigmas), []).append(c)
+    return list(groups.values())
+
+
+def _cell_from_dict(d: dict[str, Any]) -> Cell:
+    from a2pr_core.experiments.suites import Arm
+
+    arm = Arm(**{**d["arm"], "overrides": tuple(tuple(x) for x in d["arm"]["overrides"])})
+    return Cell(d["suite"], arm, d["task"], d["seed"], d["steps"],
+                Profile(**{**d["profile"], "seeds": tuple(d["profile"]["seeds"])}), tuple(d["noise_sigmas"]))
+
+
+def _run_job(args: tuple[list[dict[str, Any]], list[str], str | None, bool]) -> list[dict[str, Any]]:
+    """A worker process's job: one cell, or a group of seeds trained stacked."""
+    cell_dicts, outs, data_dir, record = args
     from a2pr_core.threads import configure_threads
 
     configure_threads(1)
-    arm = Arm(**{**cell_dict["arm"], "overrides": tuple(tuple(x) for x in cell_dict["arm"]["overrides"])})
-    cell = Cell(cell_dict["suite"], arm, cell_dict["task"], cell_dict["seed"], cell_dict["steps"],
-                Profile(**{**cell_dict["profile"], "seeds": tuple(cell_dict["profile"]["seeds"])}),
-                tuple(cell_dict["noise_sigmas"]))
-    return run_cell(cell, Path(out), Path(data_dir) if data_dir else None, record)
+    cells = [_cell_from_dict(d) for d in cell_dicts]
+    data = Path(data_dir) if data_dir else None
+    if len(cells) == 1:
+        return [run_cell(cells[0], Path(outs[0]), data, record)]
+    return run_stacked(cells, [Path(o) for o in outs], data, record)
 
 
 def run_suite(
@@ -119,8 +158,11 @@ def run_suite(
     jobs: int = 1,
     on_done: Callable[[Cell, dict[str, Any]], None] | None = None,
     cells: Sequence[Cell] | None = None,
+    stack_seeds: bool = False,
 ) -> list[dict[str, Any]]:
-    """Run every unfinished cell (``jobs`` processes, one torch thread each) and return all results."""
+    """Run every unfinished cell (``jobs`` processes, one torch thread each) and return all
+    results. ``stack_seeds``: the unfinished seeds of each arm x task train together in one
+    process (``MultiSeedTrainer``)."""
     from a2pr_core.data import load_dataset
 
     cells = list(cells if cells is not None else suite.cells(profile))
@@ -128,18 +170,26 @@ def run_suite(
     # Make each dataset once, before any worker needs it.
     for task in sorted({c.task for c in todo}):
         load_dataset(task, data_dir=data_dir, size=profile.dataset_size)
-    log.info("suite %s (%s): %d cells, %d to run", suite.name, profile.name, len(cells), len(todo))
+    log.info("suite %s (%s): %d cells, %d to run%s", suite.name, profile.name, len(cells), len(todo),
+             " (seeds stacked)" if stack_seeds else "")
+    units = seed_groups(todo) if stack_seeds else [[c] for c in todo]
     if jobs <= 1:
-        for c in todo:
-            res = run_cell(c, cell_dir(root, suite, profile, c), data_dir, suite.record_trajectories)
-            if on_done:
-                on_done(c, res)
-    else:
-        args = [(asdict(c), str(cell_dir(root, suite, profile, c)), str(data_dir) if data_dir else None,
-                 suite.record_trajectories) for c in todo]
-        with mp.get_context("spawn").Pool(jobs) as pool:
-            for c, res in zip(todo, pool.imap(_run_cell_job, args)):
+        for unit in units:
+            outs = [cell_dir(root, suite, profile, c) for c in unit]
+            if len(unit) == 1:
+                done = [run_cell(unit[0], outs[0], data_dir, suite.record_trajectories)]
+            else:
+                done = run_stacked(unit, outs, data_dir, suite.record_trajectories)
+            for c, res in zip(unit, done):
                 if on_done:
                     on_done(c, res)
+    else:
+        args = [([asdict(c) for c in unit], [str(cell_dir(root, suite, profile, c)) for c in unit],
+                 str(data_dir) if data_dir else None, suite.record_trajectories) for unit in units]
+        with mp.get_context("spawn").Pool(jobs) as pool:
+            for unit, done in zip(units, pool.imap(_run_job, args)):
+                for c, res in zip(unit, done):
+                    if on_done:
+                        on_done(c, res)
     return [json.loads((cell_dir(root, suite, profile, c) / "result.json").read_text())
             for c in cells if is_done(cell_dir(root, suite, profile, c))]

@@ -21,6 +21,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--jobs", type=int, default=1, help="parallel processes, one torch thread each (default 1)")
     run.add_argument("--seeds", default=None, help="only these seeds, e.g. 0,1")
     run.add_argument("--steps", type=int, default=None, help="override the profile's steps (for smoke tests)")
+    run.add_argument("--stack-seeds", action="store_true",
+                     help="train each arm x task's seeds together in one process (stacked parameters; "
+                          "pays off with several threads or on a GPU, see docs/performance.md)")
     run.set_defaults(func=cmd_run)
     rep = s.add_parser("report", help="write RESULTS.md and figures under docs/results/")
     rep.add_argument("--profile", default="quick")
@@ -71,7 +74,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         bar.update(1)
         bar.set_postfix_str(f"{cell.key}: score {res.get('final_score', float('nan')):.1f}")
 
-    results = run_suite(suite, profile, args.root, args.data_dir, jobs=args.jobs, on_done=done, cells=cells)
+    results = run_suite(suite, profile, args.root, args.data_dir, jobs=args.jobs, on_done=done, cells=cells,
+                        stack_seeds=args.stack_seeds)
     bar.n = len(results)
     bar.close()
     print(f"{len(results)}/{len(cells)} runs finished under {args.root / suite.name / profile.name}; "

@@ -82,3 +82,25 @@ def test_tiny_maze_suite_runs_resumes_and_reports(tmp_path, monkeypatch, capsys)
     assert "2/2 runs finished" in captured.out and "2/2" in captured.err  # the bar starts at the finished count
     for r in again:
         assert (tmp_path / "suites" / "maze" / "quick" / r["arm"] / "maze" / "s0" / "result.json").stat().st_mtime_ns == marker[r["arm"]]
+
+
+def test_stacked_seeds_write_the_cells_of_one_seed_at_a_time(tmp_path, monkeypatch):
+    """--stack-seeds: each seed's cell gets its own result and files, and its losses are those
+    of the same cell trained alone (float tolerance: the stacked matmuls round differently)."""
+    monkeypatch.setenv("A2PR_DATA_DIR", str(tmp_path / "data"))
+    suite = get_suite("noise")
+    profile = replace(PROFILES["quick"], steps=60, seeds=(0, 1), dataset_size=2000, eval_every=60,
+                      eval_episodes=1, mc_states=1)
+    cells = [replace(c, task="hopper-random", steps=60) for c in suite.cells(profile) if c.arm.label == "td3bc"]
+    stacked = run_suite(suite, profile, tmp_path / "stacked", cells=cells, stack_seeds=True, jobs=2)
+    single = run_suite(suite, profile, tmp_path / "single", cells=cells[:1])
+    assert sorted(r["seed"] for r in stacked) == [0, 1] and all(r["steps"] == 60 for r in stacked)
+    assert all("noisy_final10_mean_sigma1" in r for r in stacked)
+
+    def losses(root: Path, seed: int) -> list[float]:
+        lines = (root / "noise" / "quick" / "td3bc" / "hopper-random" / f"s{seed}" / "metrics.jsonl").read_text().splitlines()
+        return [json.loads(x)["critic_loss"] for x in lines]
+
+    assert losses(tmp_path / "stacked", 0) == pytest.approx(losses(tmp_path / "single", 0), rel=1e-4)
+    assert losses(tmp_path / "stacked", 0) != pytest.approx(losses(tmp_path / "stacked", 1), rel=1e-4)
+    assert single[0]["seed"] == 0
