@@ -31,6 +31,18 @@ def git_commit(cwd: Path | None = None) -> str:
         return "unknown"
 
 
+_CODE_COMMIT: str | None = None
+
+
+def code_commit() -> str:
+    """The commit of the code this process runs: read once, when the process's first cell
+    starts (a later read would name whatever the checkout moved to meanwhile)."""
+    global _CODE_COMMIT
+    if _CODE_COMMIT is None:
+        _CODE_COMMIT = git_commit()
+    return _CODE_COMMIT
+
+
 def cell_dir(root: Path, suite: Suite, profile: Profile, cell: Cell) -> Path:
     return Path(root) / suite.name / profile.name / cell.key
 
@@ -80,7 +92,7 @@ def _finish_cell(cell: Cell, out: Path, result: Any, dataset_size: int, start: f
         "suite": cell.suite, "arm": cell.arm.label, "algo": cell.arm.algo, "task": cell.task,
         "seed": cell.seed, "steps": result.final_step, "profile": cell.profile.name,
         "overrides": dict(cell.arm.overrides), "dataset_size": dataset_size,
-        "wall_seconds": time.time() - start, "commit": git_commit(), **_summary(evals),
+        "wall_seconds": time.time() - start, "commit": code_commit(), **_summary(evals),
     }
     if record_trajectories and result.checkpoint is not None:
         traj = maze_trajectories(result.checkpoint, cell.seed)
@@ -95,6 +107,7 @@ def run_cell(cell: Cell, out: Path, data_dir: Path | None, record_trajectories: 
     from a2pr_core.data import load_dataset
     from a2pr_core.training import Trainer
 
+    code_commit()
     cfg = cell.train_config()
     start = time.time()
     dataset = load_dataset(cfg.dataset_name, data_dir=data_dir, size=cell.profile.dataset_size)
@@ -109,6 +122,7 @@ def run_stacked(cells: Sequence[Cell], outs: Sequence[Path], data_dir: Path | No
     from a2pr_core.data import load_dataset
     from a2pr_core.multiseed import MultiSeedTrainer
 
+    code_commit()
     cfg = cells[0].train_config()
     start = time.time()
     dataset = load_dataset(cfg.dataset_name, data_dir=data_dir, size=cells[0].profile.dataset_size)
