@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from a2pr_core.experiments.runner import MAZE_TRAJECTORY_EPISODES
 from a2pr_core.experiments.suites import SUITES, Profile, Suite
 
 
@@ -181,18 +182,46 @@ def noise_bars(results: list[dict[str, Any]], out_png: Path, title: str) -> Path
     return out_png
 
 
-def maze_figure(results: list[dict[str, Any]], out_png: Path, title: str) -> Path:
+def _maze_runs(results: list[dict[str, Any]]) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+    """(result, trajectories.json) of every maze run that recorded its final evaluations."""
+    out = []
+    for r in results:
+        path = Path(r["_dir"]) / "trajectories.json"
+        if path.is_file():
+            out.append((r, json.loads(path.read_text())))
+    return out
+
+
+MAZE_GOAL_LABELS = ("reward 4", "reward 2", "reward 1", "no goal")  # goals 0, 1, 2 and -1
+
+
+def maze_goal_shares(results: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """arm -> share of its final-evaluation episodes (all seeds) ending at each goal, and the
+    episode count."""
+    goals: dict[str, list[int]] = defaultdict(list)
+    for r, traj in _maze_runs(results):
+        goals[r["arm"]].extend(traj["goals"])
+    out = {}
+    for arm, gs in sorted(goals.items()):
+        shares = {label: gs.count(g) / len(gs) for label, g in zip(MAZE_GOAL_LABELS, (0, 1, 2, -1))}
+        out[arm] = {**shares, "episodes": float(len(gs))}
+    return out
+
+
+def maze_figure(results: list[dict[str, Any]], out_png: Path, title: str, arm: str | None = None) -> Path:
+    """Final-evaluation trajectories of every seed: both policies overlaid, or ``arm``'s alone."""
     from a2pr_core.data.factory.plot import plot_maze_trajectories
 
     trajs, colors = [], []
     palette = {"a2pr": "#d62728", "td3bc": "#1f77b4"}
-    for r in results:
-        path = Path(r["_dir"]) / "trajectories.json"
-        if path.is_file():
-            for t in json.loads(path.read_text())["trajectories"]:
-                trajs.append(np.asarray(t))
-                colors.append(palette.get(r["arm"], "#7f7f7f"))
-    return plot_maze_trajectories(trajs, out_png, title + " (red: A2PR, blue: TD3+BC)", colors=colors)
+    for r, traj in _maze_runs(results):
+        if arm is not None and r["arm"] != arm:
+            continue
+        for t in traj["trajectories"]:
+            trajs.append(np.asarray(t))
+            colors.append(palette.get(r["arm"], "#7f7f7f"))
+    legend = " (red: A2PR, blue: TD3+BC)" if arm is None else f": {arm} only"
+    return plot_maze_trajectories(trajs, out_png, title + legend, colors=colors)
 
 
 def performance_profiles(agg: dict[str, dict[str, Any]], out_png: Path, title: str) -> Path:
@@ -230,11 +259,8 @@ def check_claim(suite: Suite, results: list[dict[str, Any]]) -> tuple[str, str]:
         return table.get((task, arm), {}).get("mean", math.nan)
 
     if suite.name == "maze":
-        shares = {}
-        for arm in ("a2pr", "td3bc"):
-            goals = [g for r in results if r["arm"] == arm and (Path(r["_dir"]) / "trajectories.json").is_file()
-                     for g in json.loads((Path(r["_dir"]) / "trajectories.json").read_text())["goals"]]
-            shares[arm] = goals.count(0) / len(goals) if goals else math.nan
+        got = maze_goal_shares(results)
+        shares = {arm: got.get(arm, {}).get("reward 4", math.nan) for arm in ("a2pr", "td3bc")}
         ok = shares["a2pr"] >= 0.8 and shares["td3bc"] <= 0.3
         return ("holds" if ok else "fails",
                 f"reward-4 goal reached: A2PR {shares['a2pr']:.0%}, TD3+BC {shares['td3bc']:.0%} of final-evaluation episodes")
@@ -312,7 +338,18 @@ def suite_markdown(suite: Suite, profile: Profile, results: list[dict[str, Any]]
     if suite.noise_sigmas:
         figs.append(noise_bars(results, figures_dir / f"{suite.name}_noise.png", f"{suite.name}: clean vs noisy ({commit})"))
     if suite.record_trajectories:
+        shares = maze_goal_shares(results)
+        if shares:
+            lines += ["Where the final-evaluation episodes end (all seeds; "
+                      f"each run's final checkpoint, {MAZE_TRAJECTORY_EPISODES} episodes from the start state):", "",
+                      "| arm | episodes | " + " | ".join(MAZE_GOAL_LABELS) + " |", "|---" * (2 + len(MAZE_GOAL_LABELS)) + "|"]
+            for arm, v in shares.items():
+                lines.append(f"| {arm} | {int(v['episodes'])} | " + " | ".join(f"{v[g]:.0%}" for g in MAZE_GOAL_LABELS) + " |")
+            lines.append("")
         figs.append(maze_figure(results, figures_dir / f"{suite.name}_trajectories.png", f"maze final evaluations ({commit})"))
+        for arm in shares:
+            figs.append(maze_figure(results, figures_dir / f"{suite.name}_trajectories_{arm}.png",
+                                    f"maze final evaluations ({commit})", arm=arm))
     lines += [" ".join(f"![{p.stem}]({rel}/{p.name})" for p in figs), ""]
     return "\n".join(lines)
 

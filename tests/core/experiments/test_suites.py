@@ -68,7 +68,12 @@ def test_tiny_maze_suite_runs_resumes_and_reports(tmp_path, monkeypatch, capsys)
     text = out.read_text()
     assert "Verdict:" in text and "abc1234" in text and "a2pr suite run maze --profile quick" in text
     assert "| maze |" in text and "IQM" in text
-    for fig in ("maze_curves.png", "maze_trajectories.png", "maze_value.png", "maze_profiles.png"):
+    assert "| arm | episodes | reward 4 | reward 2 | reward 1 | no goal |" in text
+    shares = report.maze_goal_shares(report.load_results(tmp_path / "suites", suite, profile))
+    assert set(shares) == {"a2pr", "td3bc"} and all(v["episodes"] == 20 for v in shares.values())
+    assert all(sum(v[g] for g in report.MAZE_GOAL_LABELS) == pytest.approx(1.0) for v in shares.values())
+    for fig in ("maze_curves.png", "maze_trajectories.png", "maze_trajectories_a2pr.png", "maze_trajectories_td3bc.png",
+                "maze_value.png", "maze_profiles.png"):
         assert (tmp_path / "docs" / "results" / fig).stat().st_size > 1000
         assert f"docs/results/{fig}" in text
     traj = json.loads((tmp_path / "suites" / "maze" / "quick" / "a2pr" / "maze" / "s0" / "trajectories.json").read_text())
