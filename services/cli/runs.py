@@ -203,6 +203,28 @@ def cmd_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_evals(args: argparse.Namespace) -> int:
+    with _client(args) as client:
+        try:
+            results, skipped = client.evaluations(args.run, from_step=args.from_step)
+        except Exception as exc:  # noqa: BLE001
+            return _rpc_error(exc)
+    if args.json:
+        for r in results:
+            print(json.dumps(r.to_dict()))
+        print(json.dumps({"skipped_steps": skipped}))
+        return 0
+    print(f"{'step':>9} {'kind':<8} {'sigma':>5} {'episodes':>8} {'score':>8} {'return':>10} {'Q est':>8} "
+          f"{'MC true':>8} {'Q err':>8}  evaluator")
+    for r in results:
+        print(f"{r.step:>9} {r.kind.value:<8} {r.noise_sigma:>5g} {r.episodes:>8} {_fmt(r.normalized_score, '.2f'):>8} "
+              f"{_fmt(r.mean_return, '.2f'):>10} {_fmt(r.q_estimate_mean, '.2f'):>8} {_fmt(r.mc_true_mean, '.2f'):>8} "
+              f"{_fmt(r.value_error_mean, '.2f'):>8}  {r.evaluator}")
+    if skipped:
+        print(f"skipped checkpoints: {', '.join(map(str, skipped))}")
+    return 0
+
+
 def cmd_stop(args: argparse.Namespace) -> int:
     with _client(args) as client:
         try:
@@ -262,6 +284,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     learner_option(show)
     show.add_argument("run")
     show.set_defaults(func=cmd_show)
+    evals = runs_sub.add_parser("evals", help="a run's recorded evaluation results, a table by step (ListEvaluations)")
+    learner_option(evals)
+    evals.add_argument("run")
+    evals.add_argument("--from-step", type=int, default=0, help="only checkpoints with step >= this")
+    evals.add_argument("--json", action="store_true", help="one JSON object per result, and the skipped steps")
+    evals.set_defaults(func=cmd_evals)
     stop = runs_sub.add_parser("stop", help="stop a run after its current step (it checkpoints)")
     learner_option(stop)
     stop.add_argument("run")

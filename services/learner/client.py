@@ -99,6 +99,24 @@ class LearnerClient:
             if not token:
                 return runs
 
+    def evaluations(self, run_id: str, from_step: int = 0, page_size: int = 0) -> tuple[list[EvalResult], list[int]]:
+        """Every recorded result of the run with step >= from_step (all pages), in (step, kind,
+        noise_sigma) order, and the checkpoint steps evaluators skipped."""
+        results: list[EvalResult] = []
+        skipped: list[int] = []
+        token = ""
+        while True:
+            request = learner_pb2.ListEvaluationsRequest(
+                run_id=run_id, from_step=from_step, page_size=page_size, page_token=token
+            )
+            response = self._stub.ListEvaluations(request, timeout=self.timeout)
+            results.extend(serde.eval_result_from_proto(r, f"results[{len(results) + i}]")
+                           for i, r in enumerate(response.results))
+            skipped.extend(response.skipped_steps)
+            token = response.next_page_token
+            if not token:
+                return results, skipped
+
     # ----------------------------------------------------------------------------- streams
 
     def watch(self, run_id: str, include_history: bool = False, timeout: float | None = None) -> Iterator[RunEvent]:

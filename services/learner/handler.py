@@ -495,6 +495,25 @@ class LearnerHandler:
         runs, more = self.registry.list(states, limit=limit, offset=offset)
         return [self._with_files(r) for r in runs], (str(offset + limit) if more else "")
 
+    def list_evaluations(
+        self, run_id: str, from_step: int = 0, page_size: int = 0, page_token: str = ""
+    ) -> tuple[list[EvalResult], list[int], str]:
+        """A page of the run's recorded results with step >= from_step, the skipped steps (first
+        page only) and the next page's token ("" on the last)."""
+        self._get(run_id)
+        _check_int("from_step", from_step, minimum=0, maximum=self.max_steps)
+        if page_size < 0 or page_size > MAX_PAGE_SIZE:
+            raise InvalidArgument("page_size", f"expected 0..{MAX_PAGE_SIZE}, got {page_size}")
+        limit = page_size or 100
+        offset = 0
+        if page_token:
+            if not page_token.isdigit() or len(page_token) > 12:
+                raise InvalidArgument("page_token", f"expected a next_page_token from ListEvaluations, got {_short(page_token)}")
+            offset = int(page_token)
+        results, more = self.registry.evaluations_page(run_id, from_step, limit=limit, offset=offset)
+        skipped = self.registry.skipped(run_id, from_step) if offset == 0 else []
+        return results, skipped, (str(offset + limit) if more else "")
+
     def stop_training(self, run_id: str) -> RunInfo:
         run = self._get(run_id)
         with self._lock:

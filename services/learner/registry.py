@@ -197,13 +197,23 @@ class RunRegistry:
 
     def evaluations(self, run_id: str) -> list[EvalResult]:
         """Every recorded result of a run, in (step, kind, sigma) order."""
-        rows = self._query(
-            "SELECT result_json FROM evaluations WHERE run_id = ? ORDER BY step, kind, sigma", (run_id,)
-        )
-        return [EvalResult.from_dict(json.loads(r["result_json"])) for r in rows]
+        return self.evaluations_page(run_id, limit=-1)[0]
 
-    def skipped(self, run_id: str) -> list[int]:
-        rows = self._query("SELECT step FROM skipped WHERE run_id = ? ORDER BY step", (run_id,))
+    def evaluations_page(
+        self, run_id: str, from_step: int = 0, limit: int = 100, offset: int = 0
+    ) -> tuple[list[EvalResult], bool]:
+        """Results with step >= from_step in (step, kind, sigma) order (``limit`` -1: all);
+        returns the page and whether more follow it."""
+        rows = self._query(
+            "SELECT result_json FROM evaluations WHERE run_id = ? AND step >= ? ORDER BY step, kind, sigma"
+            " LIMIT ? OFFSET ?",
+            (run_id, from_step, -1 if limit < 0 else limit + 1, offset),
+        )
+        more = limit >= 0 and len(rows) > limit
+        return [EvalResult.from_dict(json.loads(r["result_json"])) for r in (rows[:limit] if more else rows)], more
+
+    def skipped(self, run_id: str, from_step: int = 0) -> list[int]:
+        rows = self._query("SELECT step FROM skipped WHERE run_id = ? AND step >= ? ORDER BY step", (run_id, from_step))
         return [int(r["step"]) for r in rows]
 
     def _latest_evaluations(self, run_id: str) -> tuple[EvalResult, ...]:

@@ -113,3 +113,14 @@ class LearnerServicer(learner_pb2_grpc.LearnerServicer):
         results = [serde.eval_result_from_proto(r, f"results[{i}]") for i, r in enumerate(request.results)]
         recorded, duplicates = self.handler.report_evaluation(request.run_id, results, list(request.skipped_steps))
         return learner_pb2.ReportEvaluationResponse(recorded=recorded, duplicates=duplicates)
+
+    @_unary
+    def ListEvaluations(
+        self, request: learner_pb2.ListEvaluationsRequest, context: grpc.ServicerContext
+    ) -> learner_pb2.ListEvaluationsResponse:
+        results, skipped, token = self.handler.list_evaluations(
+            request.run_id, request.from_step, request.page_size, request.page_token
+        )
+        return learner_pb2.ListEvaluationsResponse(
+            results=[serde.eval_result_to_proto(r) for r in results], skipped_steps=skipped, next_page_token=token
+        )

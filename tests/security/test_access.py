@@ -58,6 +58,7 @@ def _calls(channel: grpc.Channel, run_id: str = "no-such-run") -> dict[str, obje
         "StreamCheckpoints": lambda: next(
             stub.StreamCheckpoints(learner_pb2.StreamCheckpointsRequest(run_id=run_id, existing_only=True), timeout=10), None),
         "ReportEvaluation": lambda: stub.ReportEvaluation(learner_pb2.ReportEvaluationRequest(run_id=run_id), timeout=10),
+        "ListEvaluations": lambda: stub.ListEvaluations(learner_pb2.ListEvaluationsRequest(run_id=run_id), timeout=10),
         "Reflection": lambda: next(reflection_pb2_grpc.ServerReflectionStub(channel).ServerReflectionInfo(
             iter([reflection_pb2.ServerReflectionRequest(list_services="")]), timeout=10)),
     }
@@ -78,7 +79,8 @@ def _health(channel: grpc.Channel) -> int:
     return health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(service="a2pr.v1.Learner"), timeout=10).status
 
 
-ALL = ("StartTraining", "StopTraining", "GetRun", "ListRuns", "WatchRun", "StreamCheckpoints", "ReportEvaluation", "Reflection")
+ALL = ("StartTraining", "StopTraining", "GetRun", "ListRuns", "WatchRun", "StreamCheckpoints", "ReportEvaluation",
+       "ListEvaluations", "Reflection")
 
 
 def test_no_token_and_a_wrong_token_are_unauthenticated_everywhere_but_health(secure_learner, pki, caplog) -> None:
@@ -103,7 +105,7 @@ def test_the_read_token_reads_and_cannot_mutate(secure_learner, pki) -> None:
         "StartTraining": CODE.PERMISSION_DENIED, "StopTraining": CODE.PERMISSION_DENIED,
         "ReportEvaluation": CODE.PERMISSION_DENIED,
         "GetRun": CODE.NOT_FOUND, "WatchRun": CODE.NOT_FOUND, "StreamCheckpoints": CODE.NOT_FOUND,  # past the check
-        "ListRuns": CODE.OK, "Reflection": CODE.OK,
+        "ListEvaluations": CODE.NOT_FOUND, "ListRuns": CODE.OK, "Reflection": CODE.OK,
     }
 
 
@@ -114,7 +116,8 @@ def test_the_write_token_does_everything(secure_learner, pki, token_files, caplo
     assert codes == {
         "StartTraining": CODE.NOT_FOUND,  # no-such-dataset: the handler answered
         "StopTraining": CODE.NOT_FOUND, "ReportEvaluation": CODE.NOT_FOUND, "GetRun": CODE.NOT_FOUND,
-        "WatchRun": CODE.NOT_FOUND, "StreamCheckpoints": CODE.NOT_FOUND, "ListRuns": CODE.OK, "Reflection": CODE.OK,
+        "WatchRun": CODE.NOT_FOUND, "StreamCheckpoints": CODE.NOT_FOUND, "ListEvaluations": CODE.NOT_FOUND,
+        "ListRuns": CODE.OK, "Reflection": CODE.OK,
     }
     # The typed client, its token from a file, trains a run end to end over TLS.
     with LearnerClient(secure_learner.address, tls_ca=str(pki.ca), token_file=str(token_files[1])) as client:

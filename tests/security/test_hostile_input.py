@@ -200,6 +200,15 @@ def test_list_runs(env: Env, states: list[int], page_size: int, page_token: str)
 
 
 @SETTINGS
+@given(run_id=run_ids(), from_step=st.one_of(I64, st.integers(-2, 300)), page_size=st.one_of(I32, st.integers(-2, 1100)),
+       page_token=st.one_of(TEXT, st.integers(-5, 10**15).map(str)))
+def test_list_evaluations(env: Env, run_id: str, from_step: int, page_size: int, page_token: str) -> None:
+    request = learner_pb2.ListEvaluationsRequest(run_id=_rid(env, run_id), from_step=from_step, page_size=page_size,
+                                                 page_token=page_token)
+    _assert(env, _code(lambda: env.stub.ListEvaluations(request, timeout=30)))
+
+
+@SETTINGS
 @given(run_id=run_ids(), history=st.booleans())
 def test_watch_run(env: Env, run_id: str, history: bool) -> None:
     request = learner_pb2.WatchRunRequest(run_id=_rid(env, run_id), include_history=history)
@@ -245,7 +254,8 @@ def test_undecodable_bytes_on_every_method(env: Env) -> None:
     """Bytes that are not the request message at all (wrong wire types, truncated varints)."""
     garbage = [b"\xff" * 64, b"\x0a\xff\xff\xff\xff\x0f", b"\x08" + b"\x80" * 20, b"\x12\x05ab", bytes(range(256))]
     for method, streaming in (("StartTraining", False), ("StopTraining", False), ("GetRun", False), ("ListRuns", False),
-                              ("WatchRun", True), ("StreamCheckpoints", True), ("ReportEvaluation", False)):
+                              ("WatchRun", True), ("StreamCheckpoints", True), ("ReportEvaluation", False),
+                              ("ListEvaluations", False)):
         make = env.channel.unary_stream if streaming else env.channel.unary_unary
         call = make(f"/a2pr.v1.Learner/{method}", request_serializer=None, response_deserializer=None)
         for payload in garbage:

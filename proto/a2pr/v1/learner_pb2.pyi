@@ -176,3 +176,25 @@ class ReportEvaluationResponse(_message.Message):
     recorded: int
     duplicates: int
     def __init__(self, recorded: _Optional[int] = ..., duplicates: _Optional[int] = ...) -> None: ...
+
+class ListEvaluationsRequest(_message.Message):
+    __slots__ = ("run_id", "from_step", "page_size", "page_token")
+    RUN_ID_FIELD_NUMBER: _ClassVar[int]
+    FROM_STEP_FIELD_NUMBER: _ClassVar[int]
+    PAGE_SIZE_FIELD_NUMBER: _ClassVar[int]
+    PAGE_TOKEN_FIELD_NUMBER: _ClassVar[int]
+    run_id: str
+    from_step: int
+    page_size: int
+    page_token: str
+    def __init__(self, run_id: _Optional[str] = ..., from_step: _Optional[int] = ..., page_size: _Optional[int] = ..., page_token: _Optional[str] = ...) -> None: ...
+
+class ListEvaluationsResponse(_message.Message):
+    __slots__ = ("results", "skipped_steps", "next_page_token")
+    RESULTS_FIELD_NUMBER: _ClassVar[int]
+    SKIPPED_STEPS_FIELD_NUMBER: _ClassVar[int]
+    NEXT_PAGE_TOKEN_FIELD_NUMBER: _ClassVar[int]
+    results: _containers.RepeatedCompositeFieldContainer[_telemetry_pb2.EvalResult]
+    skipped_steps: _containers.RepeatedScalarFieldContainer[int]
+    next_page_token: str
+    def __init__(self, results: _Optional[_Iterable[_Union[_telemetry_pb2.EvalResult, _Mapping]]] = ..., skipped_steps: _Optional[_Iterable[int]] = ..., next_page_token: _Optional[str] = ...) -> None: ...

@@ -70,6 +70,11 @@ class LearnerStub:
                 request_serializer=a2pr_dot_v1_dot_learner__pb2.ReportEvaluationRequest.SerializeToString,
                 response_deserializer=a2pr_dot_v1_dot_learner__pb2.ReportEvaluationResponse.FromString,
                 _registered_method=True)
+        self.ListEvaluations = channel.unary_unary(
+                '/a2pr.v1.Learner/ListEvaluations',
+                request_serializer=a2pr_dot_v1_dot_learner__pb2.ListEvaluationsRequest.SerializeToString,
+                response_deserializer=a2pr_dot_v1_dot_learner__pb2.ListEvaluationsResponse.FromString,
+                _registered_method=True)
 
 
 class LearnerServicer:
@@ -133,6 +138,15 @@ class LearnerServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def ListEvaluations(self, request, context):
+        """A run's recorded evaluation results in (step, kind, noise_sigma) order, a page at a time,
+        with the checkpoint steps evaluators skipped: the history a dashboard plots, without
+        holding a WatchRun stream open.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_LearnerServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -170,6 +184,11 @@ def add_LearnerServicer_to_server(servicer, server):
                     servicer.ReportEvaluation,
                     request_deserializer=a2pr_dot_v1_dot_learner__pb2.ReportEvaluationRequest.FromString,
                     response_serializer=a2pr_dot_v1_dot_learner__pb2.ReportEvaluationResponse.SerializeToString,
+            ),
+            'ListEvaluations': grpc.unary_unary_rpc_method_handler(
+                    servicer.ListEvaluations,
+                    request_deserializer=a2pr_dot_v1_dot_learner__pb2.ListEvaluationsRequest.FromString,
+                    response_serializer=a2pr_dot_v1_dot_learner__pb2.ListEvaluationsResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -362,6 +381,33 @@ class Learner:
             '/a2pr.v1.Learner/ReportEvaluation',
             a2pr_dot_v1_dot_learner__pb2.ReportEvaluationRequest.SerializeToString,
             a2pr_dot_v1_dot_learner__pb2.ReportEvaluationResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ListEvaluations(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/a2pr.v1.Learner/ListEvaluations',
+            a2pr_dot_v1_dot_learner__pb2.ListEvaluationsRequest.SerializeToString,
+            a2pr_dot_v1_dot_learner__pb2.ListEvaluationsResponse.FromString,
             options,
             channel_credentials,
             insecure,

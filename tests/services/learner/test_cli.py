@@ -26,6 +26,19 @@ def test_submit_watch_list_show_and_export(learner, capsys: pytest.CaptureFixtur
     assert run_id in listing and "completed" in listing
     assert main(["runs", "show", *address, run_id]) == 0
     assert '"state": "RUN_STATE_COMPLETED"' in capsys.readouterr().out
+    from services.learner.client import LearnerClient
+    from services.records import EvalKind, EvalResult
+
+    with LearnerClient(learner.address) as client:
+        client.report(run_id, [EvalResult(step=50, kind=EvalKind.VALUE, q_estimate_mean=5.0, mc_true_mean=4.0,
+                                          value_error_mean=1.0, episodes=3, evaluator="ray-0")], skipped_steps=[25])
+    assert main(["runs", "evals", *address, run_id]) == 0
+    table = capsys.readouterr().out
+    assert "Q err" in table and "skipped checkpoints: 25" in table
+    assert any(line.split()[:2] == ["50", "value"] and "1.00" in line and "ray-0" in line for line in table.splitlines())
+    assert main(["runs", "evals", *address, run_id, "--json", "--from-step", "26"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert '"skipped_steps": []' in lines[-1] and any('"kind": "value"' in x for x in lines[:-1])
 
     assert main(["submit", *address, *SPEC_ARGS[:-2], "--set", "w2=-1"]) == 1
     assert "INVALID_ARGUMENT: spec.overrides.w2" in capsys.readouterr().err

@@ -43,7 +43,8 @@ def test_reflection_only_client_round_trip(learner) -> None:
     pool = descriptor_pool.DescriptorPool(ProtoReflectionDescriptorDatabase(channel))
     service = pool.FindServiceByName("a2pr.v1.Learner")
     assert {m.name for m in service.methods} == {
-        "StartTraining", "StopTraining", "GetRun", "ListRuns", "WatchRun", "StreamCheckpoints", "ReportEvaluation"
+        "StartTraining", "StopTraining", "GetRun", "ListRuns", "WatchRun", "StreamCheckpoints", "ReportEvaluation",
+        "ListEvaluations",
     }
 
     def call(method: str, **fields: object):
@@ -117,6 +118,11 @@ def test_train_watch_stream_report_and_metrics(learner) -> None:
     }
     history = [e.evaluation for e in client.watch(run.run_id, include_history=True) if e.evaluation]
     assert len(history) == 3
+    listed, skipped = client.evaluations(run.run_id)
+    assert [(r.step, r.kind, r.noise_sigma) for r in listed] == [(r.step, r.kind, r.noise_sigma) for r in history]
+    assert skipped == [50] and [r.q_estimate_mean for r in listed if r.kind is EvalKind.VALUE] == [5.0]
+    assert client.evaluations(run.run_id, page_size=2) == (listed, [50])  # two pages, the same results
+    assert client.evaluations(run.run_id, from_step=51) == (listed, [])  # the skipped step 50 is before it
 
     from prometheus_client.parser import text_string_to_metric_families
 
