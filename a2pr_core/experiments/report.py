@@ -276,10 +276,15 @@ def check_claim(suite: Suite, results: list[dict[str, Any]]) -> tuple[str, str]:
         ok = all(score(t, "a2pr") >= score(t, "td3bc") for t in sel)
         return ("holds" if ok else "fails", "; ".join(f"{t}: A2PR {score(t, 'a2pr'):.1f} vs TD3+BC {score(t, 'td3bc'):.1f}" for t in sel))
     if suite.name == "value":
-        err = {arm: np.mean([r.get("value_abs_error_mean", math.nan) for r in results if r["arm"] == arm])
-               for arm in sorted({r["arm"] for r in results})}
+        arms = sorted({r["arm"] for r in results})
+        err = {arm: np.mean([r.get("value_abs_error_mean", math.nan) for r in results if r["arm"] == arm]) for arm in arms}
+        # The signed error says which way a critic is off (over- or underestimation), over the
+        # same final-10 value evaluations.
+        signed = {arm: np.mean([np.mean([e["metrics"]["value_error_mean"] for e in r["_evals"] if e["kind"] == "value"][-10:])
+                                for r in results if r["arm"] == arm]) for arm in arms}
         ok = err.get("a2pr", math.inf) <= err.get("td3bc", -math.inf)
-        return ("holds" if ok else "fails", ", ".join(f"{a} mean |Q - MC| {e:.2f}" for a, e in err.items()))
+        return ("holds" if ok else "fails",
+                ", ".join(f"{a} mean |Q - MC| {err[a]:.2f} (mean Q - MC {signed[a]:+.2f})" for a in arms))
     if suite.name == "noise":
         sigma = suite.noise_sigmas[0]
         t = score_table(results, "noisy", sigma)

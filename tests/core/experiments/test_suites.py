@@ -109,3 +109,18 @@ def test_stacked_seeds_write_the_cells_of_one_seed_at_a_time(tmp_path, monkeypat
     assert losses(tmp_path / "stacked", 0) == pytest.approx(losses(tmp_path / "single", 0), rel=1e-4)
     assert losses(tmp_path / "stacked", 0) != pytest.approx(losses(tmp_path / "stacked", 1), rel=1e-4)
     assert single[0]["seed"] == 0
+
+
+def test_value_claim_reports_absolute_and_signed_errors():
+    def rec(arm: str, errors: list[float]) -> dict:
+        evals = [{"kind": "value", "step": i, "noise_sigma": 0.0,
+                  "metrics": {"value_error_mean": e, "value_abs_error_mean": abs(e)}} for i, e in enumerate(errors)]
+        evals += [{"kind": "returns", "step": 0, "noise_sigma": 0.0, "metrics": {"normalized_score": 1.0}}]
+        return {"task": "t", "arm": arm, "seed": 0, "_evals": evals,
+                "value_abs_error_mean": float(np.mean(np.abs(errors[-10:])))}
+
+    verdict, text = report.check_claim(get_suite("value"), [rec("a2pr", [-4.0, 2.0]), rec("td3bc", [5.0, 5.0])])
+    assert verdict == "holds"
+    assert "a2pr mean |Q - MC| 3.00 (mean Q - MC -1.00)" in text and "td3bc mean |Q - MC| 5.00 (mean Q - MC +5.00)" in text
+    verdict, _ = report.check_claim(get_suite("value"), [rec("a2pr", [-9.0]), rec("td3bc", [5.0])])
+    assert verdict == "fails"
