@@ -104,11 +104,32 @@ def _plt():
     return plt
 
 
+def _task_grid(plt: Any, tasks: Sequence[str], width: float = 4.5, height: float = 3.4, cols: int = 4) -> tuple[Any, list[Any]]:
+    """One panel per task, at most ``cols`` to a row; unused panels hidden."""
+    ncols = max(1, min(cols, len(tasks)))
+    nrows = max(1, math.ceil(len(tasks) / ncols))
+    fig, axes = plt.subplots(nrows, ncols, figsize=(width * ncols, height * nrows), squeeze=False)
+    flat = [ax for row in axes for ax in row]
+    for ax in flat[len(tasks):]:
+        ax.set_visible(False)
+    return fig, flat[: len(tasks)]
+
+
+def _save(plt: Any, fig: Any, out_png: Path, title: str) -> Path:
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
 def learning_curves(results: list[dict[str, Any]], out_png: Path, title: str) -> Path:
+    """Normalized score over training per task: the mean over seeds, a band of one standard error."""
     plt = _plt()
     tasks = sorted({r["task"] for r in results})
-    fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.4), squeeze=False)
-    for ax, task in zip(axes[0], tasks):
+    fig, axes = _task_grid(plt, tasks)
+    for ax, task in zip(axes, tasks):
         for arm in sorted({r["arm"] for r in results}):
             curves = []
             for r in results:
@@ -128,39 +149,33 @@ def learning_curves(results: list[dict[str, Any]], out_png: Path, title: str) ->
         ax.set_xlabel("gradient steps")
         ax.set_ylabel("normalized score")
         ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=110)
-    plt.close(fig)
-    return out_png
+    axes[0].legend(fontsize=8)
+    return _save(plt, fig, out_png, title)
 
 
 def value_curves(results: list[dict[str, Any]], out_png: Path, title: str) -> Path:
-    """Critic's Q estimate (solid) against the Monte-Carlo true value (dashed), per arm."""
+    """Critic's Q estimate (solid) against the Monte-Carlo true value (dashed), per arm and task."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(6, 3.6))
-    for i, arm in enumerate(sorted({r["arm"] for r in results})):
-        rows = [[(e["step"], e["metrics"]["q_estimate_mean"], e["metrics"]["mc_true_mean"]) for e in r["_evals"] if e["kind"] == "value"]
-                for r in results if r["arm"] == arm]
-        rows = [x for x in rows if x]
-        if not rows:
-            continue
-        n = min(len(x) for x in rows)
-        a = np.array([x[:n] for x in rows])
-        color = f"C{i}"
-        ax.plot(a[0, :, 0], a[:, :, 1].mean(0), color=color, label=f"{arm} Q estimate")
-        ax.plot(a[0, :, 0], a[:, :, 2].mean(0), color=color, linestyle="--", label=f"{arm} Monte-Carlo true")
-    ax.set_xlabel("gradient steps")
-    ax.set_ylabel("value")
-    ax.set_title(title, fontsize=10)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out_png, dpi=110)
-    plt.close(fig)
-    return out_png
+    tasks = sorted({r["task"] for r in results})
+    fig, axes = _task_grid(plt, tasks, width=5.0, height=3.6)
+    for ax, task in zip(axes, tasks):
+        for i, arm in enumerate(sorted({r["arm"] for r in results})):
+            rows = [[(e["step"], e["metrics"]["q_estimate_mean"], e["metrics"]["mc_true_mean"]) for e in r["_evals"] if e["kind"] == "value"]
+                    for r in results if r["arm"] == arm and r["task"] == task]
+            rows = [x for x in rows if x]
+            if not rows:
+                continue
+            n = min(len(x) for x in rows)
+            a = np.array([x[:n] for x in rows])
+            color = f"C{i}"
+            ax.plot(a[0, :, 0], a[:, :, 1].mean(0), color=color, label=f"{arm} Q estimate")
+            ax.plot(a[0, :, 0], a[:, :, 2].mean(0), color=color, linestyle="--", label=f"{arm} Monte-Carlo true")
+        ax.set_title(task)
+        ax.set_xlabel("gradient steps")
+        ax.set_ylabel("value")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    return _save(plt, fig, out_png, title)
 
 
 def noise_bars(results: list[dict[str, Any]], out_png: Path, title: str) -> Path:
