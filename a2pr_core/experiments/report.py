@@ -310,7 +310,12 @@ def check_claim(suite: Suite, results: list[dict[str, Any]]) -> tuple[str, str]:
         full = np.nanmean([score(t, "a2pr") for t in tasks])
         others = {arm: np.nanmean([score(t, arm) for t in tasks]) for arm in sorted({r["arm"] for r in results}) if arm != "a2pr"}
         ok = all(full >= v for v in others.values())
-        return ("holds" if ok else "fails", f"full A2PR {full:.1f}; " + ", ".join(f"{a} {v:.1f}" for a, v in others.items()))
+        se = max((v.get("se", 0.0) for v in table.values()), default=0.0)
+        gap = max((abs(full - v) for v in others.values()), default=0.0)
+        noise = (f" (every difference, at most {gap:.2f}, is within the standard errors of up to {se:.2f}: "
+                 "the arms are indistinguishable here)") if gap < se else ""
+        return ("holds" if ok else "fails",
+                f"full A2PR {full:.1f}; " + ", ".join(f"{a} {v:.1f}" for a, v in others.items()) + noise)
     if suite.name == "threshold":
         by = {arm: np.nanmean([score(t, arm) for t in tasks]) for arm in sorted({r["arm"] for r in results})}
         best = max(by.values())

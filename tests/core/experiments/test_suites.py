@@ -124,3 +124,16 @@ def test_value_claim_reports_absolute_and_signed_errors():
     assert "a2pr mean |Q - MC| 3.00 (mean Q - MC -1.00)" in text and "td3bc mean |Q - MC| 5.00 (mean Q - MC +5.00)" in text
     verdict, _ = report.check_claim(get_suite("value"), [rec("a2pr", [-9.0]), rec("td3bc", [5.0])])
     assert verdict == "fails"
+
+
+def test_ablation_verdict_says_when_the_arms_are_within_noise():
+    def rec(arm: str, seed: int, scores: list[float]) -> dict:
+        return {"task": "t", "arm": arm, "seed": seed, "_evals": [
+            {"kind": "returns", "step": i, "noise_sigma": 0.0, "metrics": {"normalized_score": v}} for i, v in enumerate(scores)]}
+
+    close = [rec("a2pr", 0, [1.0, 5.0]), rec("without-epbl", 0, [1.0, 4.8])]
+    verdict, text = report.check_claim(get_suite("ablation"), close)
+    assert verdict == "holds" and "indistinguishable" in text
+    apart = [rec("a2pr", 0, [9.0, 9.1]), rec("without-epbl", 0, [1.0, 1.1])]
+    verdict, text = report.check_claim(get_suite("ablation"), apart)
+    assert verdict == "holds" and "indistinguishable" not in text
