@@ -379,6 +379,12 @@ def suite_markdown(suite: Suite, profile: Profile, results: list[dict[str, Any]]
     return "\n".join(lines)
 
 
+def _anchor(suite: Suite) -> str:
+    """GitHub's anchor for the suite's section heading."""
+    heading = f"{suite.name} — {suite.reproduces}".lower()
+    return "".join(c for c in heading.replace(" ", "-") if c.isalnum() or c in "-_")
+
+
 def write_report(root: Path, profile: Profile, out_md: Path, figures_dir: Path, commit: str,
                  suites: Sequence[str] | None = None, reps: int = 2000) -> Path:
     names = list(suites or SUITES)
@@ -388,12 +394,17 @@ def write_report(root: Path, profile: Profile, out_md: Path, figures_dir: Path, 
              "Numbers measured by `a2pr suite run` on a2pr's own D4RL-style datasets (see docs/datasets.md) "
              "and written by `a2pr suite report`. Normalized scores use each dataset's reference scores. "
              "Table cells: mean ± standard error over the final 10 evaluations and all seeds; best evaluation separately.", ""]
+    summary = [f"| suite (profile `{profile.name}`) | claim | verdict | runs |", "|---|---|---|---|"]
+    sections = []
     for name in names:
         suite = SUITES[name]
         results = load_results(root, suite, profile)
         cmd = f"a2pr suite run {name} --profile {profile.name}"
         rel = os.path.relpath(figures_dir, out_md.parent)
-        parts.append(suite_markdown(suite, profile, results, figures_dir, commit, cmd, reps=reps, rel=rel))
+        sections.append(suite_markdown(suite, profile, results, figures_dir, commit, cmd, reps=reps, rel=rel))
+        verdict = check_claim(suite, results)[0] if results else "not run yet"
+        summary.append(f"| [`{name}`](#{_anchor(suite)}) | {suite.claim} | {verdict} | {len(results)} |")
+    parts += summary + ["", "Why each verdict came out as it did: the last section.", ""] + sections
     notes = Path(figures_dir) / "notes.md"  # hand-written findings (why a claim failed, ...)
     if notes.is_file():
         parts.append(notes.read_text())

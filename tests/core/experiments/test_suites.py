@@ -68,6 +68,7 @@ def test_tiny_maze_suite_runs_resumes_and_reports(tmp_path, monkeypatch, capsys)
     text = out.read_text()
     assert "Verdict:" in text and "abc1234" in text and "a2pr suite run maze --profile quick" in text
     assert "| maze |" in text and "IQM" in text
+    assert "| [`maze`](#maze--the-papers-multiple-target-maze-trajectory-figure) |" in text  # the summary table
     assert "| arm | episodes | reward 4 | reward 2 | reward 1 | no goal |" in text
     shares = report.maze_goal_shares(report.load_results(tmp_path / "suites", suite, profile))
     assert set(shares) == {"a2pr", "td3bc"} and all(v["episodes"] == 20 for v in shares.values())
