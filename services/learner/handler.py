@@ -484,14 +484,7 @@ class LearnerHandler:
     def list_runs(
         self, states: Sequence[RunState] = (), page_size: int = 0, page_token: str = ""
     ) -> tuple[list[RunInfo], str]:
-        if page_size < 0 or page_size > MAX_PAGE_SIZE:
-            raise InvalidArgument("page_size", f"expected 0..{MAX_PAGE_SIZE}, got {page_size}")
-        limit = page_size or 100
-        offset = 0
-        if page_token:
-            if not page_token.isdigit() or len(page_token) > 12:
-                raise InvalidArgument("page_token", f"expected a next_page_token from ListRuns, got {_short(page_token)}")
-            offset = int(page_token)
+        limit, offset = _page(page_size, page_token, "ListRuns")
         runs, more = self.registry.list(states, limit=limit, offset=offset)
         return [self._with_files(r) for r in runs], (str(offset + limit) if more else "")
 
@@ -502,14 +495,7 @@ class LearnerHandler:
         page only) and the next page's token ("" on the last)."""
         self._get(run_id)
         _check_int("from_step", from_step, minimum=0, maximum=self.max_steps)
-        if page_size < 0 or page_size > MAX_PAGE_SIZE:
-            raise InvalidArgument("page_size", f"expected 0..{MAX_PAGE_SIZE}, got {page_size}")
-        limit = page_size or 100
-        offset = 0
-        if page_token:
-            if not page_token.isdigit() or len(page_token) > 12:
-                raise InvalidArgument("page_token", f"expected a next_page_token from ListEvaluations, got {_short(page_token)}")
-            offset = int(page_token)
+        limit, offset = _page(page_size, page_token, "ListEvaluations")
         results, more = self.registry.evaluations_page(run_id, from_step, limit=limit, offset=offset)
         skipped = self.registry.skipped(run_id, from_step) if offset == 0 else []
         return results, skipped, (str(offset + limit) if more else "")
@@ -722,6 +708,16 @@ class LearnerHandler:
             t.sink.close()
         self._janitor.join(timeout=1.0)
         self.registry.close()
+
+
+def _page(page_size: int, page_token: str, rpc: str) -> tuple[int, int]:
+    """(limit, offset) of a paged request: page_size 0..MAX_PAGE_SIZE (0: 100), and the token
+    an earlier page of ``rpc`` returned (an offset)."""
+    if page_size < 0 or page_size > MAX_PAGE_SIZE:
+        raise InvalidArgument("page_size", f"expected 0..{MAX_PAGE_SIZE}, got {page_size}")
+    if page_token and (not page_token.isdigit() or len(page_token) > 12):
+        raise InvalidArgument("page_token", f"expected a next_page_token from {rpc}, got {_short(page_token)}")
+    return page_size or 100, int(page_token) if page_token else 0
 
 
 def _check_int(field: str, value: object, minimum: int, maximum: int) -> None:
