@@ -326,7 +326,8 @@ def check_claim(suite: Suite, results: list[dict[str, Any]]) -> tuple[str, str]:
 
 
 def suite_markdown(suite: Suite, profile: Profile, results: list[dict[str, Any]], figures_dir: Path,
-                   commit: str, command: str, reps: int = 2000, rel: str | None = None) -> str:
+                   commit: str, command: str, reps: int = 2000, rel: str | None = None) -> tuple[str, str]:
+    """The suite's RESULTS.md section, and its verdict ("not run yet" without results)."""
     rel = rel if rel is not None else figures_dir.name
     run_commits = sorted({str(r.get("commit", "unknown")) for r in results})
     lines = [f"## `{suite.name}` — {suite.reproduces}", "",
@@ -334,7 +335,7 @@ def suite_markdown(suite: Suite, profile: Profile, results: list[dict[str, Any]]
              + (f", trained at commit(s) {', '.join(f'`{c}`' for c in run_commits)}" if run_commits else "")
              + f"; report written at commit `{commit}`.", ""]
     if not results:
-        return "\n".join(lines + ["No finished runs yet.", ""])
+        return "\n".join(lines + ["No finished runs yet.", ""]), "not run yet"
     verdict, numbers = check_claim(suite, results)
     lines += [f"**Claim**: {suite.claim}. **Verdict: {verdict}** — {numbers}.", ""]
     table = score_table(results)
@@ -376,7 +377,7 @@ def suite_markdown(suite: Suite, profile: Profile, results: list[dict[str, Any]]
             figs.append(maze_figure(results, figures_dir / f"{suite.name}_trajectories_{arm}.png",
                                     f"maze final evaluations ({commit})", arm=arm))
     lines += [" ".join(f"![{p.stem}]({rel}/{p.name})" for p in figs), ""]
-    return "\n".join(lines)
+    return "\n".join(lines), verdict
 
 
 def _anchor(suite: Suite) -> str:
@@ -401,8 +402,8 @@ def write_report(root: Path, profile: Profile, out_md: Path, figures_dir: Path, 
         results = load_results(root, suite, profile)
         cmd = f"a2pr suite run {name} --profile {profile.name}"
         rel = os.path.relpath(figures_dir, out_md.parent)
-        sections.append(suite_markdown(suite, profile, results, figures_dir, commit, cmd, reps=reps, rel=rel))
-        verdict = check_claim(suite, results)[0] if results else "not run yet"
+        section, verdict = suite_markdown(suite, profile, results, figures_dir, commit, cmd, reps=reps, rel=rel)
+        sections.append(section)
         summary.append(f"| [`{name}`](#{_anchor(suite)}) | {suite.claim} | {verdict} | {len(results)} |")
     parts += summary + ["", "Why each verdict came out as it did: the last section.", ""] + sections
     notes = Path(figures_dir) / "notes.md"  # hand-written findings (why a claim failed, ...)
