@@ -322,6 +322,21 @@ def check_claim(suite: Suite, results: list[dict[str, Any]]) -> tuple[str, str]:
         zero = by.get("eps+0", math.nan)
         ok = zero >= best - 2 * max(table.get((tasks[0], "eps+0"), {}).get("se", 0.0), 1e-9)
         return ("holds" if ok else "fails", ", ".join(f"{a} {v:.1f}" for a, v in by.items()))
+    if suite.name in ("sac", "official-vs-paper"):
+        # Not a pass/fail claim: the two arms side by side per task, and whether their
+        # difference is outside two standard errors of the difference.
+        base, other = (arm.label for arm in suite.arms[:2])
+        parts = []
+        for t in tasks:
+            a, b = table.get((t, base), {}), table.get((t, other), {})
+            if not a or not b:
+                continue
+            diff = b["mean"] - a["mean"]
+            se = math.hypot(a["se"], b["se"])
+            apart = "apart" if abs(diff) > 2 * se else "within two standard errors"
+            parts.append(f"{t}: {base} {a['mean']:.1f} ± {a['se']:.1f}, {other} {b['mean']:.1f} ± {b['se']:.1f} "
+                         f"({other} - {base} = {diff:+.1f}, {apart})")
+        return ("reported", "; ".join(parts))
     return ("n/a", "; ".join(f"{t}/{a}: {v['mean']:.1f}" for (t, a), v in sorted(table.items())))
 
 

@@ -138,3 +138,18 @@ def test_ablation_verdict_says_when_the_arms_are_within_noise():
     apart = [rec("a2pr", 0, [9.0, 9.1]), rec("without-epbl", 0, [1.0, 1.1])]
     verdict, text = report.check_claim(get_suite("ablation"), apart)
     assert verdict == "holds" and "indistinguishable" not in text
+
+
+@pytest.mark.parametrize("name, other", [("sac", "a2pr-sac"), ("official-vs-paper", "a2pr-paper-variant")])
+def test_paired_suites_report_both_arms_and_whether_they_differ(name, other):
+    def rec(arm: str, task: str, scores: list[float]) -> dict:
+        return {"task": task, "arm": arm, "seed": 0, "_evals": [
+            {"kind": "returns", "step": i, "noise_sigma": 0.0, "metrics": {"normalized_score": v}} for i, v in enumerate(scores)]}
+
+    results = [rec("a2pr", "near", [4.0, 6.0]), rec(other, "near", [5.0, 6.0]),
+               rec("a2pr", "far", [10.0, 10.2]), rec(other, "far", [1.0, 1.2])]
+    verdict, text = report.check_claim(get_suite(name), results)
+    assert verdict == "reported"
+    near, far = (part for part in sorted(text.split("; "), key=lambda p: not p.startswith("near")))
+    assert near == f"near: a2pr 5.0 ± 1.0, {other} 5.5 ± 0.5 ({other} - a2pr = +0.5, within two standard errors)"
+    assert far.startswith(f"far: a2pr 10.1 ± 0.1, {other} 1.1 ± 0.1 ({other} - a2pr = -9.0, apart)")
