@@ -2,8 +2,10 @@
 
 On small shared machines torch's default intra-op pool (one thread per core) collapses 15-100x
 as soon as another process competes for the cores: idle OpenMP workers spin-wait. a2pr makes
-the thread count an explicit setting (default 1) and sets ``OMP_WAIT_POLICY=PASSIVE`` for any
-OpenMP pool created later in the process (e.g. when a user asks for more threads).
+the thread count an explicit setting (default 1) with ``OMP_WAIT_POLICY=PASSIVE`` unless a
+policy was chosen before torch loaded. The command line chooses ``ACTIVE`` for ``--threads`` above 1
+(``services.cli.main.preset_omp_wait_policy``): with sleeping workers every parallel op pays a
+wake-up, and two PASSIVE threads measured 2x slower than one even on an idle machine.
 """
 
 from __future__ import annotations

@@ -51,7 +51,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="gradient steps/s, FLOPs, matmul utilization, memory, stacked seeds",
                        description="Learner throughput on synthetic Hopper-shaped data (obs 11, act 3).")
     p.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:N")
-    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default: 1)")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default: 1; above 1 sets OMP_WAIT_POLICY=ACTIVE, see README 'Threads')")
     p.add_argument("--seconds", type=float, default=5.0, help="measuring time per figure (default: 5)")
     p.add_argument("--cases", type=_names, default=None,
                    help="comma-separated, from a2pr-official,a2pr-paper-arch,a2pr-paper,td3bc,iql (default: all)")

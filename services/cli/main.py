@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 from collections.abc import Sequence
 
@@ -40,7 +41,32 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def preset_omp_wait_policy(argv: Sequence[str]) -> None:
+    """Choose OpenMP's wait policy from ``--threads`` before torch loads its OpenMP runtime.
+
+    One thread (the default) keeps a2pr_core's ``PASSIVE``: idle workers sleep, which is what
+    survives a shared machine. Several threads get ``ACTIVE``: with sleeping workers every
+    parallel op pays a wake-up, and on the 2-core development machine two PASSIVE threads were
+    2x *slower* than one even when it was idle (README, "Threads"). A value the user set wins.
+    """
+    for i, tok in enumerate(argv):
+        if tok == "--threads" and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif tok.startswith("--threads="):
+            value = tok.split("=", 1)[1]
+        else:
+            continue
+        try:
+            threads = int(value)
+        except ValueError:
+            return  # argparse reports the bad value
+        if threads > 1:
+            os.environ.setdefault("OMP_WAIT_POLICY", "ACTIVE")
+        return
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    preset_omp_wait_policy(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(

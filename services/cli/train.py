@@ -43,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="train these seeds together in one process (stacked parameters); seed N "
                    "writes to <out>-sN (default out: runs/<algo>-<task>)")
     p.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:N")
-    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default: 1; see README 'Threads')")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default: 1; above 1 sets OMP_WAIT_POLICY=ACTIVE: for a machine the run has to itself; see README 'Threads')")
     p.add_argument("--eval-every", type=int, default=5000, help="evaluate every N steps (default: 5000)")
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation (default: 10)")
     p.add_argument("--checkpoint-every", type=int, default=5000, help="checkpoint every N steps (default: 5000)")
