@@ -317,7 +317,8 @@ def check_claim(suite: Suite, results: list[dict[str, Any]]) -> tuple[str, str]:
         return ("holds" if ok else "fails",
                 f"full A2PR {full:.1f}; " + ", ".join(f"{a} {v:.1f}" for a, v in others.items()) + noise)
     if suite.name == "threshold":
-        by = {arm: np.nanmean([score(t, arm) for t in tasks]) for arm in sorted({r["arm"] for r in results})}
+        present = {r["arm"] for r in results}  # in the suite's order of eps_A, not alphabetical
+        by = {arm.label: np.nanmean([score(t, arm.label) for t in tasks]) for arm in suite.arms if arm.label in present}
         best = max(by.values())
         zero = by.get("eps+0", math.nan)
         ok = zero >= best - 2 * max(table.get((tasks[0], "eps+0"), {}).get("se", 0.0), 1e-9)
