@@ -150,6 +150,6 @@ def test_paired_suites_report_both_arms_and_whether_they_differ(name, other):
                rec("a2pr", "far", [10.0, 10.2]), rec(other, "far", [1.0, 1.2])]
     verdict, text = report.check_claim(get_suite(name), results)
     assert verdict == "reported"
-    near, far = (part for part in sorted(text.split("; "), key=lambda p: not p.startswith("near")))
+    far, near = text.split("; ")  # tasks in sorted order
     assert near == f"near: a2pr 5.0 ± 1.0, {other} 5.5 ± 0.5 ({other} - a2pr = +0.5, within two standard errors)"
     assert far.startswith(f"far: a2pr 10.1 ± 0.1, {other} 1.1 ± 0.1 ({other} - a2pr = -9.0, apart)")
