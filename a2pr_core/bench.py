@@ -305,6 +305,7 @@ def bench_train(
     *,
     device: str = "cpu",
     threads: int = 1,
+    matmul_precision: str = "highest",
     seconds: float = 5.0,
     cases: Sequence[str] = tuple(CASES),
     batch_sizes: Sequence[int] = (256, 1024),
@@ -314,6 +315,7 @@ def bench_train(
     log: Callable[[str], None] = lambda _msg: None,
 ) -> dict[str, Any]:
     """The figures of ``a2pr bench train`` as a JSON-ready dict."""
+    from a2pr_core.precision import configure_matmul_precision
     from a2pr_core.threads import configure_threads
 
     configure_threads(threads)
@@ -324,11 +326,17 @@ def bench_train(
         "device": str(dev),
         "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu",
         "threads": torch.get_num_threads(),
+        "matmul_precision": matmul_precision,
         "torch": torch.__version__,
         "shapes": {"obs_dim": OBS_DIM, "act_dim": ACT_DIM},
         "seconds_per_figure": seconds,
     }
     log("matmul reference")
+    if matmul_precision != "highest":
+        # The float32 rate too, so that a reduced-precision run shows what it gained.
+        configure_matmul_precision("highest")
+        out["matmul_256x750x750_highest"] = matmul_rate(dev, max(1.0, seconds / 2))
+    configure_matmul_precision(matmul_precision)
     ref = matmul_rate(dev, max(1.0, seconds / 2))
     out["matmul_256x750x750"] = ref
     small = make_buffer(synthetic_dataset(min(dataset_sizes)), dev)

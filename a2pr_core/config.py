@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar, Union
 
 from a2pr_core.envs.tasks import parse_task
+from a2pr_core.precision import MATMUL_PRECISIONS
 from a2pr_core.presets import a2pr_preset
 
 
@@ -310,6 +311,9 @@ class TrainConfig(_Validated):
                      pattern_doc="cpu, cuda, cuda:N or mps")
     threads: int = _f(1, "Torch intra-op threads. 1 is safe on small shared machines "
                       "(see README, 'Threads').", positive=True, max=256)
+    matmul_precision: str = _f("highest", "Float32 matmul precision: highest (exact float32), high (TF32 on "
+                               "CUDA), medium (also bfloat16 matmuls on CPUs with AMX/AVX512-BF16); see "
+                               "README, 'Reduced-precision matmuls'.", choices=MATMUL_PRECISIONS)
     eval_every: int = _f(5000, "Evaluate every this many steps (0: only at the end).", min=0)
     eval_episodes: int = _f(10, "Episodes per evaluation.", min=0, max=10_000)
     checkpoint_every: int = _f(5000, "Checkpoint every this many steps (the last step always).", positive=True)

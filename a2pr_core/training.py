@@ -29,6 +29,7 @@ from a2pr_core.data.dataset import Dataset, DatasetError, ObservationNormalizer,
 from a2pr_core.envs.tasks import make_env, parse_task
 from a2pr_core.evaluation import EvalReport, evaluate_returns, monte_carlo_values, value_report
 from a2pr_core.policy import Policy
+from a2pr_core.precision import configure_matmul_precision
 from a2pr_core.threads import configure_threads
 
 log = logging.getLogger(__name__)
@@ -125,6 +126,7 @@ class Trainer:
         self.evaluate = evaluate
         self.progress = progress
         configure_threads(config.threads)
+        configure_matmul_precision(config.matmul_precision)
         self.device = torch.device(config.device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"device: {config.device!r} requested but CUDA is not available")

@@ -8,3 +8,13 @@ os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 import torch  # noqa: E402
 
 torch.set_num_threads(1)
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _float32_matmuls_after_each_test():
+    """A test that trains with ``--matmul-precision`` changes a process-wide torch setting: put
+    it back, so that every other test runs exact float32 matmuls."""
+    yield
+    torch.set_float32_matmul_precision("highest")

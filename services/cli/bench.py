@@ -13,6 +13,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from a2pr_core.precision import MATMUL_PRECISIONS
+
 
 def _ints(text: str) -> list[int]:
     try:
@@ -52,6 +54,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                        description="Learner throughput on synthetic Hopper-shaped data (obs 11, act 3).")
     p.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:N")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default: 1; above 1 sets OMP_WAIT_POLICY=ACTIVE, see README 'Threads')")
+    p.add_argument("--matmul-precision", default="highest", choices=MATMUL_PRECISIONS,
+                   help="float32 matmul precision of the learner and of the reference matmul (default: highest; "
+                   "see README 'Reduced-precision matmuls')")
     p.add_argument("--seconds", type=float, default=5.0, help="measuring time per figure (default: 5)")
     p.add_argument("--cases", type=_names, default=None,
                    help="comma-separated, from a2pr-official,a2pr-paper-arch,a2pr-paper,td3bc,iql (default: all)")
@@ -73,7 +78,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         return 2
     try:
         result = bench_train(
-            device=args.device, threads=args.threads, seconds=args.seconds, cases=cases,
+            device=args.device, threads=args.threads, matmul_precision=args.matmul_precision,
+            seconds=args.seconds, cases=cases,
             batch_sizes=args.batch_sizes, dataset_sizes=args.dataset_sizes, seeds=args.seeds,
             flop_counter=not args.no_flop_counter, log=lambda m: print(f"... {m}", file=sys.stderr, flush=True),
         )

@@ -10,6 +10,8 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
+from a2pr_core.precision import MATMUL_PRECISIONS
+
 DEFAULT_PORT = 50051
 DEFAULT_METRICS_PORT = 9101
 
@@ -38,6 +40,9 @@ def add_server_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-resume", action="store_true", help="do not resume runs interrupted by a previous shutdown")
     p.add_argument("--no-mcap", action="store_true", help="do not write MCAP telemetry files")
     p.add_argument("--device", default="cpu", help="torch device every run trains on: cpu (default), cuda, cuda:N")
+    p.add_argument("--matmul-precision", default="highest", choices=MATMUL_PRECISIONS,
+                   help="float32 matmul precision of every run: highest (default, exact), high (TF32 on CUDA), "
+                   "medium (also bfloat16 on CPUs with AMX); see README 'Reduced-precision matmuls'")
     from services.security.cli import add_server_security_arguments
 
     add_server_security_arguments(p)
@@ -60,6 +65,7 @@ def start_server(args: argparse.Namespace):  # -> services.learner.server.Learne
         interceptors=interceptors,
         server_credentials=credentials,
         device=args.device,
+        matmul_precision=args.matmul_precision,
     )
 
 

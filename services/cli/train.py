@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from a2pr_core.config import ALGORITHMS, ConfigError, TrainConfig
+from a2pr_core.precision import MATMUL_PRECISIONS
 from services.cli.options import parse_override, parse_sigmas
 
 
@@ -44,6 +45,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "writes to <out>-sN (default out: runs/<algo>-<task>)")
     p.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:N")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default: 1; above 1 sets OMP_WAIT_POLICY=ACTIVE: for a machine the run has to itself; see README 'Threads')")
+    p.add_argument("--matmul-precision", default="highest", choices=MATMUL_PRECISIONS,
+                   help="float32 matmuls: highest (default, exact), high (TF32 on CUDA), medium (also bfloat16 "
+                   "on CPUs with AMX/AVX512-BF16; A2PR ~1.5x here); see README 'Reduced-precision matmuls'")
     p.add_argument("--eval-every", type=int, default=5000, help="evaluate every N steps (default: 5000)")
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation (default: 10)")
     p.add_argument("--checkpoint-every", type=int, default=5000, help="checkpoint every N steps (default: 5000)")
@@ -77,7 +81,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     try:
         cfg = TrainConfig(
             algo=args.algo, task=args.task, dataset=args.dataset, steps=args.steps, seed=args.seed,
-            device=args.device, threads=args.threads, eval_every=args.eval_every,
+            device=args.device, threads=args.threads, matmul_precision=args.matmul_precision,
+            eval_every=args.eval_every,
             eval_episodes=args.eval_episodes, checkpoint_every=args.checkpoint_every,
             log_every=args.log_every, mc_states=args.mc_states, mc_dataset_states=args.mc_dataset_states,
             noise_sigmas=tuple(args.noise_sigmas), overrides=dict(args.overrides),

@@ -28,6 +28,7 @@ from a2pr_core.config import ALGORITHMS, ConfigError, TrainConfig, config_to_dic
 from a2pr_core.data import load_dataset
 from a2pr_core.data.factory import catalog
 from a2pr_core.data.paths import default_data_dir
+from a2pr_core.precision import check_matmul_precision
 from a2pr_core.envs.tasks import parse_task
 from a2pr_core.evaluation import EvalReport
 from a2pr_core.training import Trainer, TrainingCallbacksBase
@@ -163,8 +164,11 @@ class LearnerHandler:
         trainer_factory: Callable[..., Any] | None = None,
         max_streams: int = 24,
         device: str = "cpu",
+        matmul_precision: str = "highest",
     ) -> None:
         self.device = device  # every run trains on the learner's device (cpu, cuda, cuda:N)
+        # and with its float32 matmul precision (process-wide in torch, so not a per-run choice)
+        self.matmul_precision = check_matmul_precision(matmul_precision)
         self.root_dir = Path(root_dir).resolve()
         self.data_dir = Path(data_dir).resolve() if data_dir is not None else default_data_dir().resolve()
         self.runs_dir = self.root_dir / "runs"
@@ -239,6 +243,7 @@ class LearnerHandler:
             "steps": spec.steps,
             "seed": spec.seed if spec.seed is not None else 0,
             "device": self.device,
+            "matmul_precision": self.matmul_precision,
             "threads": 1,
             "noise_sigmas": tuple(float(s) for s in spec.noise_sigmas),
             "overrides": overrides,

@@ -20,6 +20,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from a2pr.v1 import learner_pb2, learner_pb2_grpc
+from a2pr_core.precision import configure_matmul_precision
 from services.learner.handler import LearnerHandler
 from services.learner.servicer import LearnerServicer
 from services.telemetry.prometheus_sink import LearnerMetrics, MetricsServer
@@ -82,6 +83,7 @@ def serve(
     interceptors: Sequence[grpc.ServerInterceptor] = (),
     server_credentials: grpc.ServerCredentials | None = None,
     device: str = "cpu",
+    matmul_precision: str = "highest",
 ) -> LearnerServer:
     """Start the learner on ``host:port`` with runs under ``root_dir``; ``metrics_port=None``
     disables the Prometheus endpoint (0 picks a free port). Resumes INTERRUPTED runs.
@@ -94,6 +96,7 @@ def serve(
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device: {device!r} requested but CUDA is not available")
     torch.set_num_threads(1)  # process-wide: every training thread uses one intra-op thread
+    configure_matmul_precision(matmul_precision)  # process-wide too: every run gets it
     metrics = LearnerMetrics()
     handler = LearnerHandler(
         Path(root_dir),
@@ -105,6 +108,7 @@ def serve(
         trainer_factory=trainer_factory,
         max_streams=max(1, max_workers - 8),  # streams hold a thread each: keep some for unary calls
         device=device,
+        matmul_precision=matmul_precision,
     )
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=max_workers, thread_name_prefix="a2pr-grpc"),

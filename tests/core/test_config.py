@@ -55,6 +55,7 @@ def test_defaults_match_the_spec():
         ({"seed": -1}, "seed", [">= 0"]),
         ({"device": "gpu0"}, "device", ["cuda"]),
         ({"threads": True}, "threads", ["integer"]),
+        ({"matmul_precision": "bf16"}, "matmul_precision", ["highest", "medium", "'bf16'"]),
         ({"noise_sigmas": [float("nan")]}, "noise_sigmas[0]", ["finite"]),
         ({"overrides": {"actor_lr": -0.1}}, "overrides.actor_lr", ["> 0", "-0.1"]),
         ({"overrides": {"variant": "fast"}}, "overrides.variant", ["official", "paper"]),

@@ -75,3 +75,14 @@ def test_a_symlink_out_of_the_data_dir_is_refused(tmp_path: Path, data_dir: Path
             h.validate_spec(TrainingSpec(algorithm="a2pr", task="hopper-random", dataset="escape.hdf5", steps=10))
     finally:
         h.close()
+
+
+def test_every_run_gets_the_learners_matmul_precision(tmp_path: Path, data_dir: Path) -> None:
+    h = LearnerHandler(tmp_path / "root", data_dir=data_dir, make_missing_datasets=False, matmul_precision="medium")
+    try:
+        resolved = h.validate_spec(TrainingSpec(algorithm="a2pr", task="hopper-random", dataset="tiny-hopper.hdf5", steps=10))
+        assert resolved.train_config.matmul_precision == "medium"
+    finally:
+        h.close()
+    with pytest.raises(ValueError, match="matmul_precision"):
+        LearnerHandler(tmp_path / "root2", data_dir=data_dir, make_missing_datasets=False, matmul_precision="fast")
