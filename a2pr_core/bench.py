@@ -4,7 +4,9 @@ Every rate is measured twice: per wall-clock second and per CPU second of this p
 shared machine the wall figure moves with the neighbours' load while the CPU figure (and every
 ratio of two figures measured in the same process with the same threads) stays put. The
 utilization ratio divides the algorithm's matmul FLOPs, counted analytically from the layer
-shapes, by the rate of one large float32 matmul (256x750 @ 750x750) measured in the same process.
+shapes, by the rate of one large float32 matmul (256x750 @ 750x750) measured in the same process
+at the run's matmul precision (``--matmul-precision``; a reduced-precision run also records the
+exact float32 rate, ``matmul_256x750x750_highest``).
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ every run it trains). What each value does:
   float32 accumulation); on a CPU, float32 as ``highest``.
 - ``medium``: on CUDA as ``high``; on a CPU with AVX512-BF16 / AMX (Sapphire Rapids and newer),
   oneDNN bfloat16 matmuls (8-bit mantissa inputs, float32 accumulation): a 256x750 @ 750x750
-  matmul ran 2.7-3.3x faster on the development machine. Elsewhere it falls back to float32.
+  matmul ran 2.2-3.4x faster on the development machine. Elsewhere it falls back to float32.
 
 Reduced precision changes every value at the third significant digit, so runs are no longer the
 exact runs of the float32 code (each seed still reproduces itself on the same machine).
