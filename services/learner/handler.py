@@ -315,6 +315,10 @@ class LearnerHandler:
             try:
                 values = dict(run.train_config)
                 values["noise_sigmas"] = tuple(values.get("noise_sigmas", ()))
+                trained_with = values.get("matmul_precision", "highest")
+                # Process-wide in torch: a run resumes with this learner's precision, never its own
+                # (which would switch every other run of the process too).
+                values["matmul_precision"] = self.matmul_precision
                 cfg = TrainConfig(**values)
             except Exception as exc:  # a registry row from an incompatible version
                 self.registry.set_state(run.run_id, RunState.FAILED, f"cannot resume: {exc}")
@@ -324,6 +328,9 @@ class LearnerHandler:
                 self._launch(run, cfg, cfg.dataset, run.spec.evaluate_in_learner, resume_step=resume_step)
             resumed.append(run.run_id)
             log.info("resuming run %s from step %d", run.run_id, run.last_checkpoint_step)
+            if trained_with != self.matmul_precision:
+                log.warning("run %s trained with matmul precision %s, resumes with this learner's %s",
+                            run.run_id, trained_with, self.matmul_precision)
         return resumed
 
     def _launch(

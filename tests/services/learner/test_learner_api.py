@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 import urllib.request
@@ -9,6 +10,7 @@ from pathlib import Path
 
 import grpc
 import pytest
+import torch
 from google.protobuf import descriptor_pool
 from google.protobuf.message_factory import GetMessageClass
 from grpc_health.v1 import health_pb2, health_pb2_grpc
@@ -257,7 +259,7 @@ def test_each_invalid_request_gets_its_status_code_and_the_server_stays_up(learn
 
 def test_runs_survive_a_restart_and_interrupted_runs_resume(tmp_path: Path, data_dir: Path) -> None:
     root = tmp_path / "root"
-    first = serve(port=0, root_dir=root, metrics_port=None, data_dir=data_dir)
+    first = serve(port=0, root_dir=root, metrics_port=None, data_dir=data_dir, matmul_precision="medium")
     try:
         client = LearnerClient(first.address)
         done = _start(client, steps=50)
@@ -288,3 +290,8 @@ def test_runs_survive_a_restart_and_interrupted_runs_resume(tmp_path: Path, data
     finally:
         resumed.stop()
     assert steps[-1] == 150 and 50 in steps
+    # Every run of a learner trains with its precision (process-wide in torch): the resumed run
+    # switched to the second learner's default instead of switching the process back to its own.
+    assert json.loads((root / "runs" / done.run_id / "config.json").read_text())["train"]["matmul_precision"] == "medium"
+    assert json.loads((root / "runs" / long.run_id / "config.json").read_text())["train"]["matmul_precision"] == "highest"
+    assert torch.get_float32_matmul_precision() == "highest"
