@@ -28,9 +28,9 @@ from a2pr_core.config import ALGORITHMS, ConfigError, TrainConfig, config_to_dic
 from a2pr_core.data import load_dataset
 from a2pr_core.data.factory import catalog
 from a2pr_core.data.paths import default_data_dir
-from a2pr_core.precision import check_matmul_precision
 from a2pr_core.envs.tasks import parse_task
 from a2pr_core.evaluation import EvalReport
+from a2pr_core.precision import check_matmul_precision
 from a2pr_core.training import Trainer, TrainingCallbacksBase
 from services.learner.registry import RunRegistry
 from services.learner.streams import CHUNK_SIZE, Broadcaster, CheckpointSignal, checkpoint_chunks

@@ -4,7 +4,6 @@ recorded in the run's config, and close to the float32 values (README, "Reduced-
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 import torch
@@ -14,14 +13,6 @@ from a2pr_core.algos import build_algorithm
 from a2pr_core.config import resolve_algo_config
 from a2pr_core.precision import configure_matmul_precision
 from services.cli.main import main
-
-
-def _cpu_has_bf16_matmuls() -> bool:
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return torch.backends.mkldnn.is_available() and ("avx512_bf16" in flags or "amx_bf16" in flags)
 
 
 def _losses(precision: str, steps: int = 6) -> list[dict[str, float]]:
@@ -51,7 +42,7 @@ def test_medium_stays_close_to_float32_and_changes_values_where_the_cpu_has_bf16
     for e, r in zip(exact, reduced):
         for key in ("critic_loss", "value_loss"):
             assert r[key] == pytest.approx(e[key], rel=1e-2), key
-    if _cpu_has_bf16_matmuls():
+    if torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported():
         assert reduced != exact  # the setting reached the matmuls
 
 
