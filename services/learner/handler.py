@@ -21,7 +21,7 @@ import time
 import uuid
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import torch
 
@@ -823,7 +823,9 @@ class LearnerHandler:
                 active.checkpoints.wait(generation, self.poll_s)
 
     @contextlib.contextmanager
-    def _counted(self, active: _ActiveRun | None, counter: str) -> Iterator[None]:
+    def _counted(
+        self, active: _ActiveRun | None, counter: Literal["checkpoint_streams", "reports_in_flight"]
+    ) -> Iterator[None]:
         """Counts a call in ``active.<counter>`` while it runs: ``checkpoint_streams`` (an
         evaluator following the run) or ``reports_in_flight`` (a report recording results),
         both read by ``_awaits_final_results``; when it ends, an ended run's watchers may stop
