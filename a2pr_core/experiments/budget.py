@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -223,7 +224,9 @@ def progress(
                 step = min(ckpts[-1][0], cell.steps) if ckpts else 0
                 pid = lock_holder(work) if work else None
                 if step or pid:
-                    running.append({"cell": cell.key, "step": step, "steps": cell.steps, "pid": pid})
+                    running.append(
+                        {"cell": cell.key, "step": step, "steps": cell.steps, "pid": pid, **_last_logged(work)}
+                    )
                 left += (est["train"] + est["eval"]) * (1 - step / cell.steps) / 3600
         rows.append(
             {
@@ -238,6 +241,27 @@ def progress(
             }
         )
     return rows
+
+
+def _last_logged(work: Path | None) -> dict[str, Any]:
+    """The last step the cell's ``metrics.jsonl`` logged and its training speed there, as
+    ``logged_step`` and ``steps_per_second``; empty when the work tree has no such line. A line
+    being written (no newline yet, or not JSON) is skipped, not an error."""
+    path = work / "metrics.jsonl" if work else None
+    if path is None or not path.is_file():
+        return {}
+    with path.open("rb") as f:
+        f.seek(max(0, f.seek(0, os.SEEK_END) - 8192))
+        tail = f.read().decode("utf-8", "replace").split("\n")
+    for line in reversed(tail[:-1]):  # the text after the last newline may be half written
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict) and isinstance(row.get("step"), int):
+            sps = row.get("steps_per_second")
+            return {"logged_step": row["step"], **({"steps_per_second": float(sps)} if sps else {})}
+    return {}
 
 
 def format_progress(rows: Sequence[dict[str, Any]], results_root: Path) -> str:
@@ -258,6 +282,10 @@ def format_progress(rows: Sequence[dict[str, Any]], results_root: Path) -> str:
     for r in rows:
         for c in r.get("in_progress", []):
             now = f"training now (pid {c['pid']})" if c.get("pid") else "stopped"
+            sps, logged = c.get("steps_per_second"), c.get("logged_step")
+            if c.get("pid") and sps and logged is not None:
+                left_min = max(0, c["steps"] - logged) / sps / 60
+                now += f", logged step {logged} at {sps:.1f} steps/s: ~{left_min:.0f} min of training left at that rate"
             lines.append(
                 f"in progress: {r['suite']} {c['cell']}, checkpoint at step {c['step']} of {c['steps']}, {now}"
             )

@@ -5,6 +5,7 @@ needs (a clone holding only committed results rebuilds RESULTS.md)."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 from dataclasses import replace
@@ -15,6 +16,7 @@ import pytest
 from a2pr_core.experiments import budget
 from a2pr_core.experiments.runner import (
     cell_dir,
+    cell_lock,
     git_commit_cell,
     publish_cell,
     result_dir,
@@ -239,6 +241,21 @@ def test_budget_style_cell_end_to_end_and_a_report_from_a_clone(tmp_path, monkey
     assert now["maze"]["left_core_hours"] == pytest.approx(left - gone)
     assert main(["suite", "plan", "--results", str(clone / "results"), "--root", str(tmp_path / "work")]) == 0
     assert f"in progress: maze {running.key}, checkpoint at step 60000 of 100000, stopped" in capsys.readouterr().out
+    # While a process holds the cell, the plan reads its speed from the last whole metrics line.
+    work = ckpts.parent
+    (work / "metrics.jsonl").write_text(
+        json.dumps({"step": 61_000, "steps_per_second": 12.5})
+        + "\n"
+        + json.dumps({"step": 62_000, "steps_per_second": 10.0})
+        + "\n"
+        + '{"step": 63'
+    )
+    with cell_lock(work):
+        assert main([*plan, "--root", str(tmp_path / "work")]) == 0
+        (busy,) = {r["suite"]: r for r in json.loads(capsys.readouterr().out)["progress"]}["maze"]["in_progress"]
+        assert (busy["pid"], busy["logged_step"], busy["steps_per_second"]) == (str(os.getpid()), 62_000, 10.0)
+        assert main(["suite", "plan", "--results", str(clone / "results"), "--root", str(tmp_path / "work")]) == 0
+        assert "logged step 62000 at 10.0 steps/s: ~63 min of training left" in capsys.readouterr().out
     assert main(["suite", "plan", "--results", str(clone / "results")]) == 0
     assert "maze           1/18" in capsys.readouterr().out
     # The cell counts as finished from the clone's results tree: nothing reruns.
