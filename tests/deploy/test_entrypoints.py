@@ -56,6 +56,7 @@ class Stack:
             d.mkdir(parents=True)
         self.ray_tmp = Path(tempfile.mkdtemp(prefix="a2pr-rt-", dir="/tmp"))  # short: Ray's socket paths
         self.processes: dict[str, subprocess.Popen[bytes]] = {}
+        self.restarts: dict[str, int] = {}
 
     def mounts(self, service: str) -> dict[str, Path]:
         return {tgt: self.volumes[src] for src, tgt, _ in volume_mounts(self.services[service]) if src in self.volumes}
@@ -121,7 +122,7 @@ class Stack:
         return env
 
     def start(self, service: str) -> subprocess.Popen[bytes]:
-        log = open(self.tmp / f"{service}.log", "wb")
+        log = open(self.tmp / f"{service}.log", "ab")  # a restart appends, as `docker compose logs` keeps both
         p = subprocess.Popen(
             self.command(service),
             env=self.env(service),
@@ -133,6 +134,17 @@ class Stack:
         )
         self.processes[service] = p
         return p
+
+    def keep_up(self, service: str) -> None:
+        """compose's ``restart: unless-stopped`` for ``service``: an exited process is started
+        again, its process group killed first. A Ray worker whose raylet does not register within
+        Ray's fixed 30 s (seen on a loaded 2-core machine) exits, and compose restarts it."""
+        assert self.services[service].get("restart") == "unless-stopped", service
+        p = self.processes[service]
+        if p.poll() is not None:
+            _signal_group(p.pid, signal.SIGKILL)
+            self.restarts[service] = self.restarts.get(service, 0) + 1
+            self.start(service)
 
     def log(self, service: str) -> str:
         return (self.tmp / f"{service}.log").read_text(errors="replace")[-3000:]
@@ -258,9 +270,11 @@ def test_compose_commands_run_a_learner_a_ray_cluster_and_the_evaluator(stack: S
             if info.state.value == "completed" and kinds >= {"returns", "value", "noisy"}:
                 break
             assert head.poll() is None, f"the evaluator driver exited:\n{stack.log('ray-head')}"
+            stack.keep_up("ray-worker")
             time.sleep(1.0)
     assert kinds >= {"returns", "value", "noisy"}, (
-        f"final checkpoint evaluations {kinds}\nray-head:\n{stack.log('ray-head')}\nworker:\n{stack.log('ray-worker')}"
+        f"final checkpoint evaluations {kinds} (worker restarts: {stack.restarts.get('ray-worker', 0)})\n"
+        f"ray-head:\n{stack.log('ray-head')}\nworker:\n{stack.log('ray-worker')}"
     )
 
     # The evaluator ran its actor on the worker: the head has no CPU, the cluster has the worker's one.
