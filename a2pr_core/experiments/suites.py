@@ -64,6 +64,9 @@ PROFILES: dict[str, Profile] = {
 # The priority order for the budget profile: suites are dropped from the end, never
 # steps or seeds.
 BUDGET_PRIORITY: tuple[str, ...] = ("maze", "mixed", "locomotion", "ablation", "threshold")
+# The locomotion suite's dataset kinds in the order the budget's second stage takes them,
+# dropped whole from the end when they do not fit.
+LOCOMOTION_PRIORITY: tuple[str, ...] = ("medium-replay", "medium", "random", "medium-expert")
 
 
 @dataclass(frozen=True)
@@ -174,12 +177,16 @@ SUITES: dict[str, Suite] = {
         ),
         Suite(
             "locomotion",
-            "the paper's main D4RL table",
-            "on medium-replay and random, A2PR >= TD3+BC on each environment",
-            (A2PR, TD3BC),
+            "the paper's main D4RL table (Gym-MuJoCo), with its value-estimation figure and noisy-state "
+            "appendix read from the same runs",
+            "A2PR's normalized score >= TD3+BC's and >= IQL's on each task",
+            (A2PR, TD3BC, IQL),
             tuple(f"{e}-{k}" for e in _ENVS for k in ("random", "medium", "medium-replay", "medium-expert")),
             quick_steps_factor=0.2,
-            profile_tasks=(("budget", tuple(f"{e}-{k}" for e in _ENVS for k in ("medium-replay", "random"))),),
+            # The paper's noisy-state test (N(0, 1) on every observation) at every evaluation.
+            noise_sigmas=(1.0,),
+            # Kind-major, in LOCOMOTION_PRIORITY's order: the kinds the budget's second stage fits.
+            profile_tasks=(("budget", tuple(f"{e}-{k}" for k in ("medium-replay", "medium") for e in _ENVS)),),
         ),
         Suite(
             "ablation",
