@@ -34,7 +34,7 @@ from a2pr_core.envs.tasks import parse_task
 from a2pr_core.evaluation import EvalReport
 from a2pr_core.precision import check_matmul_precision
 from a2pr_core.training import Trainer, TrainingCallbacksBase
-from services.learner.registry import RunRegistry
+from services.learner.registry import RunRegistry, StorageError
 from services.learner.run_process import RunFailed, RunJob, RunProcess
 from services.learner.streams import (
     CHUNK_SIZE,
@@ -442,6 +442,8 @@ class LearnerHandler:
                 self._settle(active)
                 if not active.settled:  # an evaluator follows: wait for its report, a bounded time
                     timer = threading.Timer(self.final_results_wait_s, self._settle, args=(active, True))
+            except StorageError as exc:  # a full disk: one line; the next start marks it INTERRUPTED
+                log.error("run %s: cannot record its end (%s): %s", run_id, state.value, exc)
                     timer.daemon = True
                     timer.start()
                 if self.metrics is not None:

@@ -6,12 +6,18 @@ is a duplicate and changes nothing) and ``skipped`` (checkpoints an evaluator pa
 Every update is one transaction; the database runs in WAL mode, so a crash leaves the last
 committed state. Opening the registry marks runs that were PENDING or RUNNING (the previous
 learner died under them) as INTERRUPTED, so the server can resume them.
+
+A write the storage refuses (a full disk, an I/O error, a read-only or locked file) raises
+``StorageError`` with SQLite's first error and the file's path: SQLite may already have rolled
+the transaction back itself (it does on a full disk), so a failing ROLLBACK never replaces it.
 """
 
 from __future__ import annotations
 
 import builtins  # builtins.list: in the class, after its method list(), "list" names that method
+import errno
 import json
+import logging
 import sqlite3
 import threading
 import time
@@ -21,7 +27,35 @@ from typing import Any
 
 from services.records import EvalResult, RunInfo, RunState, TrainingSpec
 
+log = logging.getLogger(__name__)
+
 SCHEMA_VERSION = 1
+
+# Errors that mean the storage has no room: SQLite's SQLITE_FULL, and the OS's.
+_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
+
+
+class StorageError(Exception):
+    """The storage refused a read or write of ``path``; ``full`` when it has no room left
+    (a full disk or quota), else an I/O error, a read-only or a locked file."""
+
+    def __init__(self, path: Path, cause: BaseException, action: str = "write") -> None:
+        self.path = Path(path)
+        self.full = is_storage_full(cause)
+        what = "the disk is full" if self.full else "storage unavailable"
+        super().__init__(f"{what}: cannot {action} {self.path} ({cause})")
+
+
+def is_storage_full(exc: BaseException) -> bool:
+    """Whether ``exc`` says the storage has no room: SQLite's "database or disk is full"
+    (SQLITE_FULL), or an OSError ENOSPC, EDQUOT or EFBIG."""
+    if isinstance(exc, OSError):
+        return exc.errno in _FULL_ERRNOS
+    code = getattr(exc, "sqlite_errorcode", None)  # Python >= 3.11
+    if code is not None:
+        return (code & 0xFF) == sqlite3.SQLITE_FULL
+    return "database or disk is full" in str(exc)
+
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS runs (
@@ -82,15 +116,30 @@ class RunRegistry:
     # ------------------------------------------------------------------------------ writes
 
     def _write(self, sql: str, params: Sequence[Any]) -> int:
+        """One statement in one transaction; a failure raises its first error (StorageError
+        for an operational one: a full disk, I/O, locking), never the ROLLBACK's."""
         with self._lock:
-            self._conn.execute("BEGIN IMMEDIATE")
             try:
-                cur = self._conn.execute(sql, params)
-                self._conn.execute("COMMIT")
-            except BaseException:
-                self._conn.execute("ROLLBACK")
-                raise
+                self._conn.execute("BEGIN IMMEDIATE")
+                try:
+                    cur = self._conn.execute(sql, params)
+                    self._conn.execute("COMMIT")
+                except BaseException as first:
+                    self._rollback(first)
+                    raise
+            except sqlite3.OperationalError as exc:
+                raise StorageError(self.path, exc) from exc
             return cur.rowcount
+
+    def _rollback(self, first: BaseException) -> None:
+        """Roll back after ``first``, unless SQLite already did (it does on SQLITE_FULL and some
+        I/O errors); a ROLLBACK that fails too is logged, and ``first`` is what the caller sees."""
+        if not self._conn.in_transaction:
+            return
+        try:
+            self._conn.execute("ROLLBACK")
+        except sqlite3.Error as exc:
+            log.warning("registry %s: ROLLBACK after %r failed too: %s", self.path, first, exc)
 
     def _mark_interrupted(self) -> list[str]:
         with self._lock:
@@ -176,7 +225,10 @@ class RunRegistry:
 
     def _query(self, sql: str, params: Sequence[Any] = ()) -> list[sqlite3.Row]:
         with self._lock:
-            return self._conn.execute(sql, params).fetchall()
+            try:
+                return self._conn.execute(sql, params).fetchall()
+            except sqlite3.OperationalError as exc:  # an I/O error or a locked file
+                raise StorageError(self.path, exc, "read") from exc
 
     def get(self, run_id: str) -> RunInfo | None:
         rows = self._query("SELECT * FROM runs WHERE run_id = ?", (run_id,))

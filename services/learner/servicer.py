@@ -2,12 +2,15 @@
 
 Domain exceptions become status codes here, at the edge: InvalidArgument -> INVALID_ARGUMENT,
 NotFound -> NOT_FOUND, ResourceExhausted -> RESOURCE_EXHAUSTED, and an undecodable field
-(serde.DecodeError, e.g. an unknown enum value) -> INVALID_ARGUMENT; anything unexpected is
-logged and INTERNAL, and the server keeps serving.
+(serde.DecodeError, e.g. an unknown enum value) -> INVALID_ARGUMENT; storage that refuses a
+write (registry.StorageError, or an OSError of the disk) -> RESOURCE_EXHAUSTED when the disk is
+full, UNAVAILABLE otherwise, naming the file as ``<root>/...``; anything unexpected is logged
+and INTERNAL, and the server keeps serving.
 """
 
 from __future__ import annotations
 
+import errno
 import functools
 import logging
 from collections.abc import Callable, Iterator
@@ -18,6 +21,7 @@ import grpc
 from a2pr.v1 import learner_pb2, learner_pb2_grpc
 from services.learner import serde
 from services.learner.handler import InvalidArgument, LearnerHandler, NotFound, ResourceExhausted
+from services.learner.registry import StorageError, is_storage_full
 
 log = logging.getLogger(__name__)
 
@@ -36,15 +40,38 @@ _CODES: tuple[tuple[type[Exception], grpc.StatusCode], ...] = (
 MAX_DETAILS = 1024
 
 
-def _details(exc: Exception) -> str:
+def _details(exc: Exception | str) -> str:
     text = str(exc)
     return text if len(text) <= MAX_DETAILS else f"{text[:MAX_DETAILS]}... ({len(text)} characters)"
 
 
-def _abort(context: grpc.ServicerContext, exc: Exception) -> None:
+# OS errors of the storage that are not "full": the disk or its file system is failing.
+_UNAVAILABLE_ERRNOS = frozenset({errno.EIO, errno.EROFS})
+
+
+def _storage_status(exc: Exception) -> tuple[grpc.StatusCode, str] | None:
+    """The status of a storage failure (None: not one): RESOURCE_EXHAUSTED for a full disk,
+    UNAVAILABLE for another refusal of the storage; the message names the file."""
+    if isinstance(exc, StorageError):
+        return (grpc.StatusCode.RESOURCE_EXHAUSTED if exc.full else grpc.StatusCode.UNAVAILABLE), str(exc)
+    if isinstance(exc, OSError) and (is_storage_full(exc) or exc.errno in _UNAVAILABLE_ERRNOS):
+        what = "the disk is full" if is_storage_full(exc) else "storage unavailable"
+        where = f"cannot write {exc.filename}" if exc.filename else "cannot write"
+        code = grpc.StatusCode.RESOURCE_EXHAUSTED if is_storage_full(exc) else grpc.StatusCode.UNAVAILABLE
+        return code, f"{what}: {where} ({exc.strerror or exc})"
+    return None
+
+
+def _abort(context: grpc.ServicerContext, exc: Exception, client_text: Callable[[str], str]) -> None:
+    """Abort the call with ``exc``'s status; ``client_text`` takes server paths out of a message."""
     for kind, code in _CODES:
         if isinstance(exc, kind):
             context.abort(code, _details(exc))
+    storage = _storage_status(exc)
+    if storage is not None:
+        code, message = storage
+        log.warning("refused a call, %s", message)  # one line: the server's own path, no traceback
+        context.abort(code, _details(client_text(message)))
     log.exception("unexpected error in the learner servicer")
     context.abort(grpc.StatusCode.INTERNAL, f"internal error: {type(exc).__name__}")
 
@@ -55,7 +82,7 @@ def _unary(method: F) -> F:
         try:
             return method(self, request, context)
         except Exception as exc:  # any failure is mapped to a status code
-            _abort(context, exc)
+            _abort(context, exc, self.handler.client_text)
 
     return wrapper  # type: ignore[return-value]  # the wrapper has the wrapped method's signature
 
@@ -66,7 +93,7 @@ def _stream(method: F) -> F:
         try:
             yield from method(self, request, context)
         except Exception as exc:  # any failure is mapped to a status code
-            _abort(context, exc)
+            _abort(context, exc, self.handler.client_text)
 
     return wrapper  # type: ignore[return-value]  # the wrapper has the wrapped method's signature
 

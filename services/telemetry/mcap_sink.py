@@ -11,10 +11,15 @@ loses at most the last ``flush_seconds`` of training metrics and no result, and 
 can be read while it is written: ``services.telemetry.export.read_messages`` (and
 ``a2pr runs export``) read it record by record and stop cleanly at its unfinished end.
 ``close`` writes the summary and footer.
+
+A write the disk refuses (full, or an I/O error) is logged once, as one line naming the file,
+and ends the segment there: the records flushed before it stay readable, later ones of this
+session are dropped, and ``close`` only releases the file (no traceback at shutdown).
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Sequence
@@ -34,6 +39,8 @@ EVAL_TOPICS: dict[EvalKind, str] = {
     EvalKind.NOISY: "/eval/noisy",
 }
 SEGMENT_PATTERN = "telemetry-*.mcap"
+
+log = logging.getLogger(__name__)
 
 
 def segment_paths(run_dir: Path) -> list[Path]:
@@ -66,6 +73,7 @@ class McapSink:
         self._flush_seconds = flush_seconds
         self._dirty = False
         self._closed = False
+        self._failed = False  # the disk refused a write: the segment ends at its last flush
         self._stop = threading.Event()
         self._write(TOPIC_CONFIG, serde.run_config_to_proto(run), time.time())
         self._flush()
@@ -79,16 +87,29 @@ class McapSink:
     def _write(self, topic: str, message: object, at: float) -> None:
         ns = int(at * 1e9)
         with self._lock:
-            if self._closed:
+            if self._closed or self._failed:
                 return
-            self._writer.write_message(topic, message, log_time=ns, publish_time=ns)
+            try:
+                self._writer.write_message(topic, message, log_time=ns, publish_time=ns)
+            except OSError as exc:
+                self._fail(exc)
+                return
             self._dirty = True
 
     def _flush(self) -> None:
         with self._lock:
-            if not self._closed and self._dirty:
-                self._writer._writer.flush()  # finishes the open chunk and flushes the file
+            if not self._closed and not self._failed and self._dirty:
+                try:
+                    self._writer._writer.flush()  # finishes the open chunk and flushes the file
+                except OSError as exc:
+                    self._fail(exc)
+                    return
                 self._dirty = False
+
+    def _fail(self, exc: OSError) -> None:
+        """The disk refused a write (under the lock): say so once and write no more."""
+        self._failed = True
+        log.warning("MCAP %s: %s; the segment ends at its last flush", self.path, exc.strerror or exc)
 
     def on_metrics(self, progress: TrainingProgress) -> None:
         self._write(TOPIC_METRICS, serde.training_progress_to_proto(progress), progress.time)
@@ -110,7 +131,15 @@ class McapSink:
             if self._closed:
                 return
             self._closed = True
-            self._writer.finish()
-            self._file.close()
+            if not self._failed:
+                try:
+                    self._writer.finish()
+                except OSError as exc:
+                    self._fail(exc)
+            try:
+                self._file.close()
+            except OSError as exc:  # the buffered tail cannot be written either; the fd is closed
+                if not self._failed:
+                    self._fail(exc)
         if self._timer is not threading.current_thread():
             self._timer.join(timeout=5.0)
