@@ -436,14 +436,14 @@ class LearnerHandler:
             active.holds_slot = False
             try:
                 self._set_state(active, state, error)
+            except StorageError as exc:  # a full disk: one line; the next start marks it INTERRUPTED
+                log.error("run %s: cannot record its end (%s): %s", run_id, state.value, exc)
             finally:
                 active.done.set()
                 active.checkpoints.notify()
                 self._settle(active)
                 if not active.settled:  # an evaluator follows: wait for its report, a bounded time
                     timer = threading.Timer(self.final_results_wait_s, self._settle, args=(active, True))
-            except StorageError as exc:  # a full disk: one line; the next start marks it INTERRUPTED
-                log.error("run %s: cannot record its end (%s): %s", run_id, state.value, exc)
                     timer.daemon = True
                     timer.start()
                 if self.metrics is not None:
