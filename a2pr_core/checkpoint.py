@@ -77,7 +77,11 @@ class Checkpoint:
     @property
     def policy(self) -> Policy:
         return Policy(
-            self.algorithm.actor, self.algorithm.networks.get("critic"), self.normalizer, self.algorithm.device
+            self.algorithm.actor,
+            self.algorithm.networks.get("critic"),
+            self.normalizer,
+            self.algorithm.device,
+            self.algorithm.reward_scale,
         )
 
     @property

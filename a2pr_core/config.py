@@ -220,27 +220,61 @@ class TD3BCConfig(_Validated):
 
 @dataclass(frozen=True)
 class IQLConfig(_Validated):
-    """IQL (Kostrikov, Nair & Levine, "Offline RL with Implicit Q-Learning", ICLR 2022).
+    """IQL (Kostrikov, Nair & Levine, "Offline RL with Implicit Q-Learning", ICLR 2022), as its
+    authors' Gym-MuJoCo code computes it (ikostrikov/implicit_q_learning; docs/algorithm.md
+    section 4). Each step, in their order:
 
-    ``L_V = E[|tau - 1(u < 0)| u^2]`` with ``u = min_i Q_target_i(s, a) - V(s)``;
-    ``L_Q = sum_i MSE(Q_i(s, a), r + gamma (1 - d) V(s'))``;
-    actor: advantage-weighted regression ``mean(min(exp(beta A), max_exp_adv) (pi(s) - a)^2)``
-    on the shared deterministic actor (the Gaussian log-likelihood with fixed std, up to a
-    constant; CORL's deterministic IQL policy). Actor and critics 256-256.
+    - V: ``L_V = mean(|tau - 1(u < 0)| u^2)``, ``u = min_i Q_target_i(s, a) - V(s)``;
+    - actor (with the new V and the target critics): ``L_pi = -mean(min(exp(beta (min_i
+      Q_target_i(s, a) - V(s))), max_exp_adv) log pi(a|s))``, pi a Gaussian with mean
+      ``tanh(mu(s))`` and a learned state-independent log-std in [-5, 2]; its learning rate
+      decays from ``actor_lr`` to 0 on a cosine over the run's steps;
+    - Q (with the new V): ``L_Q = MSE(Q1, y) + MSE(Q2, y)``, ``y = r + gamma (1 - d) V(s')``;
+    - ``Q_target <- tau Q + (1 - tau) Q_target``.
+
+    Networks 256-256 with orthogonal(sqrt 2) weights and zero biases; dataset actions clipped to
+    ``+-(1 - 1e-5) max_action``; on hopper, halfcheetah and walker2d the rewards are multiplied by
+    ``1000 / (max - min episode return of the dataset)``. Evaluation acts with the mean.
+
+    ``variant="deterministic"`` is a2pr's earlier IQL, kept so that results made with it can be
+    made again: a deterministic ``max_action tanh`` actor trained by
+    ``mean(min(exp(beta A), max_exp_adv) |pi(s) - a|^2)`` with A from the V before its step, the
+    order V, Q (``(MSE + MSE) / 2``), target, actor, and torch's default initialization. Its
+    results were also made with ``actor_lr_schedule="constant"``, ``reward_scaling="none"`` and
+    ``normalize_states=True``.
     """
 
     name: ClassVar[str] = "iql"
 
+    variant: str = _f(
+        "authors",
+        "authors: the IQL authors' Gaussian policy and step order (default); deterministic: a2pr's earlier "
+        "deterministic-actor IQL.",
+        choices=("authors", "deterministic"),
+    )
     gamma: float = _f(0.99, "Discount factor.", min=0.0, max=1.0)
     tau: float = _f(0.005, "Soft target update rate of the critics.", positive=True, max=1.0)
-    actor_lr: float = _f(3e-4, "Actor learning rate (Adam).", positive=True)
+    actor_lr: float = _f(3e-4, "Actor learning rate (Adam), the cosine schedule's start.", positive=True)
+    actor_lr_schedule: str = _f(
+        "cosine",
+        "cosine: the actor's learning rate decays to 0 over the run's steps (the authors'); constant.",
+        choices=("cosine", "constant"),
+    )
     critic_lr: float = _f(3e-4, "Twin critics' learning rate (Adam).", positive=True)
     value_lr: float = _f(3e-4, "Value network's learning rate (Adam).", positive=True)
     batch_size: int = _f(256, "Transitions per gradient step.", positive=True)
     expectile: float = _f(0.7, "Expectile tau of the value loss.", positive=True, max=1.0)
-    beta: float = _f(3.0, "Inverse temperature of the advantage weights.", min=0.0)
+    beta: float = _f(3.0, "Inverse temperature of the advantage weights (the authors' temperature).", min=0.0)
     max_exp_adv: float = _f(100.0, "Clip of exp(beta * A).", positive=True)
-    normalize_states: bool = _f(True, "Normalize observations with the dataset mean and std (+1e-3).")
+    reward_scaling: str = _f(
+        "authors",
+        "authors: on hopper, halfcheetah and walker2d, rewards times 1000 / (max - min episode return); "
+        "none: rewards as they are.",
+        choices=("authors", "none"),
+    )
+    normalize_states: bool = _f(
+        False, "Normalize observations with the dataset mean and std (+1e-3); the authors' IQL does not."
+    )
 
 
 @dataclass(frozen=True)

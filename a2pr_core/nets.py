@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -73,6 +74,53 @@ class Actor(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.max_action * torch.tanh(self.net(obs))
+
+
+class GaussianActor(nn.Module):
+    """IQL's Gym-MuJoCo policy: ``N(max_action * tanh(mu(s)), diag(exp(log_std)^2))`` with a
+    learned state-independent ``log_std`` clipped to ``[log_std_min, log_std_max]`` and no tanh
+    change of variables (the IQL authors' ``NormalTanhPolicy`` with ``state_dependent_std=False``,
+    ``tanh_squash_distribution=False``, ``log_std_min=-5``; their ``LOG_STD_MAX`` is 2).
+
+    ``forward`` is the distribution's mean, the action evaluation takes (the authors sample at
+    temperature 0), so ``Policy`` and the evaluators act with it as with a deterministic actor.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden: Sequence[int],
+        max_action: float,
+        log_std_min: float = -5.0,
+        log_std_max: float = 2.0,
+    ) -> None:
+        super().__init__()
+        self.net = mlp(obs_dim, hidden, act_dim)
+        self.log_std = nn.Parameter(torch.zeros(act_dim))
+        self.max_action = float(max_action)
+        self.log_std_min, self.log_std_max = float(log_std_min), float(log_std_max)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.max_action * torch.tanh(self.net(obs))
+
+    def log_prob(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """``log N(act; mean(obs), std^2)`` summed over the action dimensions, shape ``(..., 1)``."""
+        log_std = self.log_std.clamp(self.log_std_min, self.log_std_max)
+        z = (act - self(obs)) * torch.exp(-log_std)
+        return (-0.5 * z.square() - log_std - 0.5 * math.log(2 * math.pi)).sum(dim=-1, keepdim=True)
+
+
+@torch.no_grad()
+def orthogonal_init_(module: nn.Module, gain: float = math.sqrt(2.0)) -> nn.Module:
+    """Every ``nn.Linear`` of ``module``: orthogonal weights of ``gain``, zero biases (the IQL
+    authors' flax ``default_init``, ``orthogonal(sqrt(2))``, on every dense layer, output layers
+    included). Draws from torch's global generator (``seeded_init`` seeds it)."""
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            nn.init.orthogonal_(m.weight, gain=gain)
+            nn.init.zeros_(m.bias)
+    return module
 
 
 class TwinQ(nn.Module):

@@ -25,8 +25,12 @@ class Policy:
         critic: nn.Module | None,
         normalizer: ObservationNormalizer,
         device: torch.device | str = "cpu",
+        reward_scale: float = 1.0,
     ) -> None:
         self.device = torch.device(device)
+        # The critic learned rewards times this (Algorithm.reward_scale): estimates are divided
+        # by it, so that they are in the units of the returns they are compared with.
+        self.reward_scale = float(reward_scale)
         self.actor = actor.to(self.device).eval()
         # Every algorithm's critic is a TwinQ (a2pr_core.algos.base.Algorithm.critic).
         self.critic = cast(TwinQ, critic.to(self.device).eval()) if critic is not None else None
@@ -48,9 +52,11 @@ class Policy:
 
     @torch.no_grad()
     def q_value(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
-        """The critic's estimate Q1(s, a) (the critic the actor maximizes), shape (B,)."""
+        """The critic's estimate Q1(s, a) (the critic the actor maximizes) in the dataset's
+        reward units, shape (B,)."""
         if self.critic is None:
             raise ValueError("this policy has no critic (value estimates need one)")
         x = self._obs(np.atleast_2d(obs))
         a = torch.as_tensor(np.atleast_2d(np.asarray(act, dtype=np.float32)), device=self.device)
-        return self.critic.q1_value(x, a).squeeze(1).cpu().numpy()
+        q = self.critic.q1_value(x, a).squeeze(1)
+        return (q if self.reward_scale == 1.0 else q / self.reward_scale).cpu().numpy()

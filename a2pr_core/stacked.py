@@ -168,6 +168,10 @@ class StackedAlgorithm:
         first = algorithms[0]
         if first.name not in SUPPORTED:
             raise ValueError(f"algo: stacked seeds support {list(SUPPORTED)}, not {first.name!r}")
+        if first.name == "iql" and first.config.variant != "deterministic":
+            # Its Gaussian actor (a log-std vector beside the MLP) and the actor's learning-rate
+            # schedule have no stacked form yet.
+            raise ValueError("algo: stacked seeds support IQL's variant 'deterministic' only, not 'authors'")
         for alg in algorithms[1:]:
             if type(alg) is not type(first) or alg.config != first.config:
                 raise ValueError("algorithms: every stacked seed needs the same algorithm and config")
@@ -184,6 +188,10 @@ class StackedAlgorithm:
         # t is an instance of (_StackedDraws, the algorithm's class): its draws come from every seed.
         cast(_StackedDraws, t).generators = [a.generator for a in algorithms]
         t.total_it = first.total_it
+        # What ``prepare`` took from the run (the same dataset and length for every seed).
+        t.reward_scale = first.reward_scale
+        if hasattr(first, "schedule_steps"):
+            t.schedule_steps = first.schedule_steps  # type: ignore[attr-defined]
         t.networks = {name: _stack([a.networks[name] for a in algorithms], idx) for name in first.networks}
         t._params = {name: list(m.parameters()) for name, m in t.networks.items()}
         for name, opt in first.optimizers.items():

@@ -171,6 +171,7 @@ class Trainer:
         self.algorithm: Algorithm = build_algorithm(
             config.algo, self.algo_config, obs_dim, act_dim, max_action, self.device, config.seed
         )
+        self.algorithm.prepare(dataset, self.env_id, config.steps)
         self.ckpt_dir = self.out_dir / "checkpoints"
         self.step = 0
         self.evaluations: list[EvalReport] = []
@@ -226,7 +227,8 @@ class Trainer:
 
     # -- the loop ---------------------------------------------------------------------------
     def policy(self) -> Policy:
-        return Policy(self.algorithm.actor, self.algorithm.networks.get("critic"), self.normalizer, self.device)
+        alg = self.algorithm
+        return Policy(alg.actor, alg.networks.get("critic"), self.normalizer, self.device, alg.reward_scale)
 
     def run(
         self, stop_event: threading.Event | None = None, evaluate_on_stop: Callable[[], bool] | None = None

@@ -10,7 +10,7 @@ from typing import Any, cast
 import torch
 from torch import nn
 
-from a2pr_core.data.dataset import Batch
+from a2pr_core.data.dataset import Batch, Dataset
 from a2pr_core.nets import VAE, TwinQ
 
 _INIT_LOCK = threading.Lock()
@@ -128,6 +128,9 @@ class Algorithm:
         self.generator = torch.Generator(device=device)
         self.generator.manual_seed(seed)
         self.total_it = 0
+        # What the critics' rewards are in units of the dataset's: Q / reward_scale is in the
+        # dataset's units (IQL rescales locomotion rewards; every other algorithm leaves them).
+        self.reward_scale = 1.0
         self.networks: dict[str, nn.Module] = {}
         self.optimizers: dict[str, torch.optim.Optimizer] = {}
 
@@ -149,6 +152,11 @@ class Algorithm:
         return torch.randn(tuple(shape), generator=self.generator, device=self.device)
 
     # -- the algorithm ----------------------------------------------------------------------
+    def prepare(self, dataset: Dataset, env_id: str, steps: int) -> None:
+        """Called once by the trainer before the first step, with the dataset, the task's
+        environment and the run's length: what an algorithm takes from them (IQL: its reward
+        scale and its actor's learning-rate schedule). Default: nothing."""
+
     def update(self, batch: Batch) -> Metrics:
         """One gradient step. Returns detached scalar tensors (never synced here)."""
         raise NotImplementedError
@@ -182,7 +190,7 @@ class Algorithm:
                     tensors[f"opt.{name}.{idx}.{key}"] = torch.as_tensor(value)
             opt_meta[name] = sd["param_groups"]
         tensors["rng.generator"] = self.generator.get_state()
-        return tensors, {"total_it": self.total_it, "optimizers": opt_meta}
+        return tensors, {"total_it": self.total_it, "optimizers": opt_meta, "reward_scale": self.reward_scale}
 
     def load_train_state(
         self, tensors: dict[str, torch.Tensor], meta: dict[str, Any], networks_only: bool = False
@@ -193,6 +201,8 @@ class Algorithm:
             if not sd:
                 continue
             module.load_state_dict(sd)
+        # Checkpoints written before rewards could be rescaled trained on the dataset's own.
+        self.reward_scale = float(meta.get("reward_scale", 1.0))
         if networks_only:
             return
         for name, opt in self.optimizers.items():

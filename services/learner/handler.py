@@ -122,6 +122,9 @@ class _ActiveRun:
         self.process: Any = None  # services.learner.run_process.RunProcess when the run has its own
         self.last_step = 0
         self.last_time = time.monotonic()
+        # The furthest step the run has shown (GetRun, ListRuns, WatchRun): a resumed run trains
+        # again from its checkpoint up to it, and those replayed steps are not shown as progress.
+        self.reported_step = 0
         self.stop_requested = False  # StopTraining was asked (the run is STOPPING, then STOPPED)
         # Whether an evaluator follows the run: checkpoint streams open now, and whether one was
         # sent the final checkpoint. WatchRun waits for the final results only then.
@@ -396,6 +399,7 @@ class LearnerHandler:
         if telemetry.prometheus is not None:
             telemetry.prometheus.start_counting_at(resume_step or 0)
         active.last_step = resume_step or 0
+        active.reported_step = run.step
         active.thread = threading.Thread(
             target=self._train,
             args=(active, cfg, dataset_source, evaluate),
@@ -573,8 +577,10 @@ class LearnerHandler:
             rate = (step - active.last_step) / elapsed if elapsed > 0 and step > active.last_step else 0.0
         active.last_step, active.last_time = step, now
         progress = TrainingProgress(step=step, total_steps=total, steps_per_second=rate, metrics=clean)
-        self.registry.update_progress(active.run_id, step, rate, clean)
-        active.events.publish(RunEvent(progress=progress))
+        self.registry.update_progress(active.run_id, step, rate, clean)  # its step: the furthest reached
+        if step > active.reported_step:  # not a step a resumed run trains again
+            active.reported_step = step
+            active.events.publish(RunEvent(progress=progress))
         self._telemetry_for(active.run_id).sink.on_metrics(progress)
 
     def _on_checkpoint(self, active: _ActiveRun, step: int, path: Path) -> None:

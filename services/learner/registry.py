@@ -189,8 +189,11 @@ class RunRegistry:
         )
 
     def update_progress(self, run_id: str, step: int, steps_per_second: float, metrics: Mapping[str, float]) -> None:
+        """The run's latest metrics; its step is the furthest reached (a resumed run trains the
+        steps after its checkpoint again, and its step never goes back)."""
         self._write(
-            "UPDATE runs SET step = ?, steps_per_second = ?, latest_metrics_json = ?, updated_at = ? WHERE run_id = ?",
+            "UPDATE runs SET step = MAX(step, ?), steps_per_second = ?, latest_metrics_json = ?, updated_at = ?"
+            " WHERE run_id = ?",
             (step, steps_per_second, json.dumps(dict(metrics)), time.time(), run_id),
         )
 

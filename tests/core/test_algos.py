@@ -213,6 +213,7 @@ def test_official_actor_gradient_flows_through_the_vae_path():
         ("a2pr", {"variant": "paper", "arch": "paper"}, 200),
         ("td3bc", {}, 1000),
         ("iql", {}, 1000),
+        ("iql", {"variant": "deterministic"}, 200),
     ],
 )
 def test_same_seed_gives_identical_losses(algo, overrides, steps):

@@ -45,7 +45,7 @@ CASES = [
     ("a2pr", {"use_epbl": False}),
     ("a2pr", {"advantage_weighted_vae": False, "use_aapc": False}),
     ("td3bc", {}),
-    ("iql", {}),
+    ("iql", {"variant": "deterministic"}),
 ]
 
 
@@ -114,6 +114,8 @@ def test_mismatched_seeds_are_refused():
     a.update(buf.sample(B, a.generator))
     with pytest.raises(ValueError, match="same step"):
         StackedAlgorithm([a, make("td3bc", 1, {})])
+    with pytest.raises(ValueError, match="IQL's variant 'deterministic' only"):
+        StackedAlgorithm([make("iql", 0, {}), make("iql", 1, {})])
 
 
 def test_cli_seeds_match_single_seed_runs(tmp_path, hopper_hdf5):
