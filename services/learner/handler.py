@@ -950,7 +950,7 @@ def _page(page_size: int, page_token: str, rpc: str) -> tuple[int, int]:
     an earlier page of ``rpc`` returned (an offset)."""
     if page_size < 0 or page_size > MAX_PAGE_SIZE:
         raise InvalidArgument("page_size", f"expected 0..{MAX_PAGE_SIZE}, got {page_size}")
-    if page_token and (not page_token.isdigit() or len(page_token) > 12):
+    if page_token and (not (page_token.isascii() and page_token.isdigit()) or len(page_token) > 12):
         raise InvalidArgument("page_token", f"expected a next_page_token from {rpc}, got {_short(page_token)}")
     return page_size or 100, int(page_token) if page_token else 0
 

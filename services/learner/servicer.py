@@ -1,5 +1,9 @@
 """The ``a2pr.v1.Learner`` gRPC servicer: proto -> handler -> proto, nothing else.
 
+Every string of a request is checked for control characters first (``services.security.text``:
+TextError -> INVALID_ARGUMENT naming the field), and every status message has its control
+characters escaped.
+
 Domain exceptions become status codes here, at the edge: InvalidArgument -> INVALID_ARGUMENT,
 NotFound -> NOT_FOUND, ResourceExhausted -> RESOURCE_EXHAUSTED, and an undecodable field
 (serde.DecodeError, e.g. an unknown enum value) -> INVALID_ARGUMENT; storage that refuses a
@@ -22,6 +26,7 @@ from a2pr.v1 import learner_pb2, learner_pb2_grpc
 from services.learner import serde
 from services.learner.handler import InvalidArgument, LearnerHandler, NotFound, ResourceExhausted
 from services.learner.registry import StorageError, is_storage_full
+from services.security.text import TextError, check_request_text, escape_controls
 
 log = logging.getLogger(__name__)
 
@@ -32,6 +37,7 @@ _CODES: tuple[tuple[type[Exception], grpc.StatusCode], ...] = (
     (NotFound, grpc.StatusCode.NOT_FOUND),
     (ResourceExhausted, grpc.StatusCode.RESOURCE_EXHAUSTED),
     (serde.DecodeError, grpc.StatusCode.INVALID_ARGUMENT),
+    (TextError, grpc.StatusCode.INVALID_ARGUMENT),
 )
 
 
@@ -41,7 +47,8 @@ MAX_DETAILS = 1024
 
 
 def _details(exc: Exception | str) -> str:
-    text = str(exc)
+    """A status message: control characters escaped (``\\x00``), cut to MAX_DETAILS."""
+    text = escape_controls(str(exc))
     return text if len(text) <= MAX_DETAILS else f"{text[:MAX_DETAILS]}... ({len(text)} characters)"
 
 
@@ -80,6 +87,7 @@ def _unary(method: F) -> F:
     @functools.wraps(method)
     def wrapper(self: Any, request: Any, context: grpc.ServicerContext) -> Any:
         try:
+            check_request_text(request)  # every string of the request, before the handler sees it
             return method(self, request, context)
         except Exception as exc:  # any failure is mapped to a status code
             _abort(context, exc, self.handler.client_text)
@@ -91,6 +99,7 @@ def _stream(method: F) -> F:
     @functools.wraps(method)
     def wrapper(self: Any, request: Any, context: grpc.ServicerContext) -> Iterator[Any]:
         try:
+            check_request_text(request)
             yield from method(self, request, context)
         except Exception as exc:  # any failure is mapped to a status code
             _abort(context, exc, self.handler.client_text)
