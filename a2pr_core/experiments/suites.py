@@ -148,6 +148,18 @@ class Cell:
 A2PR = Arm("a2pr", "a2pr")
 TD3BC = Arm("td3bc", "td3bc")
 IQL = Arm("iql", "iql")
+# a2pr's IQL before it became the authors' (deterministic actor, constant actor lr, raw rewards,
+# normalized states): the mixed suite's first IQL cells were trained with it, under the label "iql".
+IQL_DETERMINISTIC = Arm(
+    "iql-deterministic",
+    "iql",
+    (
+        ("variant", "deterministic"),
+        ("actor_lr_schedule", "constant"),
+        ("reward_scaling", "none"),
+        ("normalize_states", True),
+    ),
+)
 _ENVS = ("hopper", "halfcheetah", "walker2d")
 # The maze's dataset variants (a2pr_core/data/factory/maze_data.py MAZE_VARIANTS), as tasks.
 MAZE_BUDGET_TASKS = ("maze-tight", "maze", "maze-wide")
@@ -171,7 +183,7 @@ SUITES: dict[str, Suite] = {
             "mixed",
             "the paper's mixed low-quality dataset figure (99% random + 1% expert)",
             "A2PR's normalized score >= 1.5x TD3+BC's and > IQL's on each environment",
-            (A2PR, TD3BC, IQL),
+            (A2PR, TD3BC, IQL, IQL_DETERMINISTIC),
             tuple(f"{e}-mixed" for e in _ENVS),
             quick_steps_factor=0.5,
         ),
