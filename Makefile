@@ -7,14 +7,15 @@ VENV   ?= .venv
 BIN     = $(VENV)/bin
 STAMP   = $(VENV)/.a2pr-installed
 
-.PHONY: setup tools run lint test test-slow test-compose clean
+.PHONY: setup tools run lint test test-slow test-compose docs clean
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml
+# pyproject.toml's ranges, resolved to constraints.txt's exact versions (what CI tests).
+$(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e ".[all,dev]"
+	$(BIN)/pip install --quiet -c constraints.txt -e ".[all,dev]"
 	touch $(STAMP)
 
 # The main job, the embedded default: learner (gRPC 127.0.0.1:50051, /metrics :9101) + local Ray
@@ -48,6 +49,11 @@ test-slow: setup tools
 test-compose: setup tools
 	bash deploy/ci/install-docker.sh
 	$(BIN)/python -m pytest -q -s -m compose tests/deploy/test_compose_up.py
+
+# The API reference of a2pr_core from its docstrings (pdoc), in docs/api/ (not committed);
+# tests/test_api_docs.py builds it the same way and fails on an import error or a broken reference.
+docs: setup
+	$(BIN)/python scripts/build_api_docs.py --out docs/api
 
 clean:
 	rm -rf runs/learner

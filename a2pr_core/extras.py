@@ -3,9 +3,9 @@
 ``pip install a2pr`` gives the core (training, evaluation, datasets, checkpoints). The rest comes
 with extras declared in ``pyproject.toml``: ``service`` (gRPC learner, Ray evaluators, MCAP,
 Prometheus), ``zoo`` (training the behavior policies), ``report`` (plots and suite reports),
-``minari`` (Minari datasets); ``all`` is every one of them. Code that needs an extra calls
-:func:`require` first, so a missing one fails with the line to run instead of a bare
-``ModuleNotFoundError`` deep inside a library.
+``minari`` (Minari datasets), ``tensorboard`` (TensorBoard event files); ``all`` is every one
+of them. Code that needs an extra calls :func:`require` first, so a missing one fails with the
+line to run instead of a bare ``ModuleNotFoundError`` deep inside a library.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ EXTRAS: dict[str, tuple[str, ...]] = {
     "zoo": ("stable_baselines3",),
     "report": ("matplotlib", "rliable", "arch", "pandas"),
     "minari": ("minari",),
+    "tensorboard": ("tensorboard",),
 }
 
 

@@ -6,7 +6,8 @@
 #
 # TORCH_VARIANT=cpu installs torch's CPU-only wheel (small image); cuda installs the default
 # Linux wheel, which bundles the CUDA runtime (run with the NVIDIA container toolkit; see
-# deploy/docker-compose.gpu.yml). Every other dependency is pyproject.toml's pins (core + service + report).
+# deploy/docker-compose.gpu.yml). Every other dependency is pyproject.toml's (core + service + report),
+# at constraints.txt's exact versions, the set CI tests.
 # The container's role is its command (docker-compose.yml): the commands docs/deploy.md documents.
 
 ARG PYTHON_VERSION=3.12
@@ -29,21 +30,22 @@ RUN set -eu; \
     if [ -n "$CA_BUNDLE" ]; then export PIP_CERT="$CA_BUNDLE"; fi; \
     python3 -m venv /opt/a2pr && /opt/a2pr/bin/pip install --upgrade pip
 WORKDIR /src
-# Dependencies first (a layer that survives code changes): torch of the chosen variant, then
-# the rest of pyproject.toml's core list and its `service` and `report` extras (the image runs the
-# learner, the evaluators and the suites; `zoo` and `minari` stay out).
-COPY pyproject.toml ./
+# Dependencies first (a layer that survives code changes): torch of the chosen variant at
+# constraints.txt's version, then the rest of pyproject.toml's core list and its `service` and
+# `report` extras (the image runs the learner, the evaluators and the suites; `zoo`, `minari` and
+# `tensorboard` stay out: the learner takes dataset files and factory names, not Minari ids).
+COPY pyproject.toml constraints.txt ./
 RUN set -eu; \
     if [ -n "$WHEELS" ]; then export PIP_FIND_LINKS="$WHEELS"; fi; \
     if [ -n "$CA_BUNDLE" ]; then export PIP_CERT="$CA_BUNDLE"; fi; \
-    torch_pin="$(python3 -c 'import tomllib; print(next(d for d in tomllib.load(open("pyproject.toml","rb"))["project"]["dependencies"] if d.startswith("torch")))')"; \
+    torch_pin="$(grep -E '^torch==' constraints.txt)"; \
     case "$TORCH_VARIANT" in \
       cpu)  /opt/a2pr/bin/pip install --index-url "$TORCH_CPU_INDEX" "$torch_pin" ;; \
       cuda) /opt/a2pr/bin/pip install "$torch_pin" ;; \
       *)    echo "TORCH_VARIANT: expected cpu or cuda, got '$TORCH_VARIANT'" >&2; exit 2 ;; \
     esac; \
     python3 -c 'import tomllib; p = tomllib.load(open("pyproject.toml","rb"))["project"]; print("\n".join(p["dependencies"] + [d for e in ("service", "report") for d in p["optional-dependencies"][e]]))' > /tmp/requirements.txt; \
-    /opt/a2pr/bin/pip install -r /tmp/requirements.txt
+    /opt/a2pr/bin/pip install -c constraints.txt -r /tmp/requirements.txt
 COPY a2pr_core ./a2pr_core
 COPY services ./services
 COPY proto ./proto

@@ -196,3 +196,82 @@ def test_the_wheel_without_extras_trains_the_core_and_names_the_missing_extras(t
         timeout=300,
     )
     assert r.returncode == 0 and json.loads(r.stdout)["step"] == 20, r.stderr[-2000:]
+
+
+# ------------------------------------------------------------------ ranges, constraints, license
+
+RUNTIME_EXTRAS = ("service", "zoo", "report", "minari", "tensorboard")
+
+
+def _constraints() -> dict[str, str]:
+    """constraints.txt as {canonical name: exact version}."""
+    from packaging.utils import canonicalize_name
+
+    out = {}
+    for line in (REPO / "constraints.txt").read_text().splitlines():
+        line = line.split("#", 1)[0].strip()
+        if line:
+            name, sep, version = line.partition("==")
+            assert sep and version, f"constraints.txt: expected NAME==VERSION, got {line!r}"
+            out[canonicalize_name(name)] = version
+    return out
+
+
+def _requirements(groups: tuple[str, ...]):
+    from packaging.requirements import Requirement
+
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    reqs = [Requirement(d) for d in project["dependencies"]]
+    for group in groups:
+        reqs += [Requirement(d) for d in project["optional-dependencies"][group]]
+    return reqs
+
+
+def test_runtime_dependencies_are_ranges_that_admit_the_constraints_versions():
+    """A library's dependencies are compatible ranges (a lower and an upper bound, no exact pin),
+    and each range admits the exact version constraints.txt (what CI installs) holds."""
+    from packaging.utils import canonicalize_name
+
+    pinned = _constraints()
+    for req in _requirements(RUNTIME_EXTRAS):
+        ops = {s.operator for s in req.specifier}
+        assert "==" not in ops and ">=" in ops and "<" in ops, f"{req}: expected a range like >=A,<B"
+        version = pinned.get(canonicalize_name(req.name))
+        assert version is not None, f"{req.name} is not in constraints.txt"
+        assert req.specifier.contains(version, prereleases=True), f"{req} does not admit constraints.txt's {version}"
+    for req in _requirements(("dev",)):  # the dev tools may be exact (formatter, type checker)
+        version = pinned.get(canonicalize_name(req.name))
+        assert version is not None and req.specifier.contains(version, prereleases=True), (str(req), version)
+
+
+def test_constraints_keep_the_cpu_torch_line_and_one_grpcio_version():
+    pinned = _constraints()
+    assert pinned["torch"] == "2.13.0"  # no +cpu label: matches the CPU and CUDA wheels alike
+    grpc = {name: v for name, v in pinned.items() if name == "grpcio" or name.startswith("grpcio-")}
+    assert {"grpcio", "grpcio-health-checking", "grpcio-reflection", "grpcio-tools"} <= set(grpc)
+    assert len(set(grpc.values())) == 1, grpc
+
+
+def test_make_setup_and_the_image_install_the_constraints():
+    makefile = (REPO / "Makefile").read_text()
+    assert re.search(r"^\t\$\(BIN\)/pip install .*-c constraints\.txt -e \"\.\[all,dev\]\"$", makefile, re.M)
+    assert re.search(r"^\$\(STAMP\): pyproject\.toml constraints\.txt$", makefile, re.M)
+    assert "-c constraints.txt -r /tmp/requirements.txt" in (REPO / "deploy" / "Dockerfile").read_text()
+
+
+def test_license_file_is_the_mit_license_pyproject_declares():
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    assert project["license"] == "MIT" and project["license-files"] == ["LICENSE"]
+    text = (REPO / "LICENSE").read_text()
+    assert text.startswith("MIT License") and "Permission is hereby granted, free of charge" in text
+
+
+def test_the_minari_extra_can_reach_minaris_default_remote():
+    """``a2pr[minari]`` brings huggingface_hub, which Minari's default remote (hf://farama-minari)
+    needs for ``minari download``; nothing here touches the network."""
+    (req,) = _requirements(("minari",))[-1:]
+    assert req.name == "minari" and "hf" in req.extras
+    from minari.storage.remotes import DEFAULT_REMOTE
+    from minari.storage.remotes.huggingface import HuggingFaceStorage
+
+    assert DEFAULT_REMOTE.startswith("hf://") and HuggingFaceStorage.__name__

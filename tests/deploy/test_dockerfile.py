@@ -1,6 +1,7 @@
 """deploy/Dockerfile without a Docker engine: its dependency step, run here with pip stubbed
-out, installs pyproject.toml's torch pin from the right index for each TORCH_VARIANT and then
-exactly pyproject.toml's core dependencies and its service and report extras; a wrong variant
+out, installs constraints.txt's torch from the right index for each TORCH_VARIANT and then
+exactly pyproject.toml's core dependencies and its service and report extras, constrained to
+constraints.txt's versions; a wrong variant
 stops the build; the runtime stage runs the entrypoint as a non-root user."""
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ def run_step(tmp_path: Path, variant: str, **args: str) -> tuple[subprocess.Comp
     work = tmp_path / "src"
     work.mkdir()
     shutil.copy(REPO / "pyproject.toml", work)
+    shutil.copy(REPO / "constraints.txt", work)
     script = dependency_step().replace("/opt/a2pr/bin/pip", str(pip))
     script = script.replace("/tmp/requirements.txt", str(tmp_path / "requirements.txt"))
     env = {
@@ -67,7 +69,7 @@ def run_step(tmp_path: Path, variant: str, **args: str) -> tuple[subprocess.Comp
 
 
 def torch_pin() -> str:
-    (pin,) = [d for d in PINS if re.match(r"torch\b", d)]
+    (pin,) = [d for d in (REPO / "constraints.txt").read_text().splitlines() if re.match(r"torch==", d)]
     return pin
 
 
@@ -75,7 +77,7 @@ def test_cpu_variant_installs_the_pinned_torch_from_the_cpu_index_then_the_pins(
     r, calls = run_step(tmp_path, "cpu")
     assert r.returncode == 0, r.stderr
     assert calls[0] == f"install --index-url https://example.invalid/whl/cpu {torch_pin()}"
-    assert calls[1] == f"install -r {tmp_path / 'requirements.txt'}"
+    assert calls[1] == f"install -c constraints.txt -r {tmp_path / 'requirements.txt'}"
     assert (tmp_path / "requirements.txt").read_text().splitlines() == IMAGE_PINS
 
 
