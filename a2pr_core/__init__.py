@@ -8,8 +8,8 @@ This package never imports grpc, ray, mcap or prometheus_client: the service lay
 import os as _os
 
 # Idle OpenMP threads sleep instead of spin-waiting: with spinning, torch on a small shared
-# machine collapses 10x or more as soon as another process competes for the cores (README,
-# "Threads"). It must be set before torch starts its OpenMP runtime, hence here; the command
+# machine collapses 10x or more as soon as another process competes for the cores
+# (docs/performance.md, "Threads"). It must be set before torch starts its OpenMP runtime, hence here; the command
 # line sets ACTIVE first when asked for several threads (services.cli.main).
 _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 

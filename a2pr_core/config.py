@@ -355,18 +355,28 @@ def algo_config_from_dict(algo: str, values: Mapping[str, Any]) -> AlgoConfig:
 
 _DEVICE_PATTERN = r"cpu|cuda(:\d+)?|mps"
 
+#: What a run's dataset may be on a learner (StartTraining, ``a2pr submit``, ``a2pr up``): the
+#: learner reads only its own data directory. The flags' help (the ``api_doc`` of
+#: ``TrainConfig.dataset``), the proto's ``TrainingSpec.dataset`` comment and the learner's error
+#: all say this sentence; ``tests/services/test_cli_help.py`` keeps them equal.
+API_DATASET_NAME_PATTERN = r"[A-Za-z0-9][A-Za-z0-9._+-]{0,254}"  # and no "..": the sentence below
+API_DATASET_NAMES = (
+    "a file name in the learner's data directory (.hdf5, .h5 or .npz, the suffix optional; letters, digits, "
+    "'.', '_', '+', '-'; no path separators, no '..', no minari: ids) or a dataset factory name"
+)
+
 
 @dataclass(frozen=True)
 class TrainConfig(_Validated):
     """One training run: what to train, on what, for how long, and the evaluation protocol
     (docs/algorithm.md section 5).
 
-    The one definition of every run setting: each field's metadata holds its doc, bounds and
-    choices; the CLI flags of ``a2pr train``/``submit``/``up`` are generated from it
-    (``services.cli.options``), the learner validates a spec by building one, and
-    ``tests/proto/test_spec_drift.py`` fails when the proto's ``TrainingSpec`` gains or lacks a
-    field. ``process=True`` marks the settings of the process that trains (the learner's own
-    for its runs, so not in the API).
+    The one definition of every run setting: each field's metadata holds its doc (and, where a
+    learner accepts less than ``a2pr train``, its ``api_doc``), bounds and choices; the CLI flags
+    of ``a2pr train``/``submit``/``up`` are generated from it (``services.cli.options``), the
+    learner validates a spec by building one, and ``tests/proto/test_spec_drift.py`` fails when
+    the proto's ``TrainingSpec`` gains or lacks a field. ``process=True`` marks the settings of
+    the process that trains (the learner's own for its runs, so not in the API).
     """
 
     algo: str = _f("a2pr", "Algorithm.", choices=ALGORITHMS)
@@ -375,8 +385,10 @@ class TrainConfig(_Validated):
     )
     dataset: str = _f(
         "",
-        "Dataset: a file path (.hdf5, .npz), a Minari dataset id, or a factory name; empty means the task's name.",
+        "Dataset: a file path (.hdf5, .h5, .npz), minari:<dataset-id> (read from MINARI_DATASETS_PATH), or a "
+        "dataset factory name; empty means the task's name.",
         max_length=255,
+        api_doc=f"Dataset: {API_DATASET_NAMES}; empty means the task's name.",
     )
     dataset_size: int = _f(
         0,
@@ -398,7 +410,7 @@ class TrainConfig(_Validated):
     )
     threads: int = _f(
         1,
-        "Torch intra-op threads. 1 is safe on small shared machines (see README, 'Threads').",
+        "Torch intra-op threads. 1 is safe on small shared machines (see docs/performance.md, 'Threads').",
         positive=True,
         max=256,
         process=True,
@@ -407,7 +419,7 @@ class TrainConfig(_Validated):
         "highest",
         "Float32 matmul precision: highest (exact float32), high (TF32 on "
         "CUDA), medium (also bfloat16 matmuls on CPUs with AMX/AVX512-BF16); see "
-        "README, 'Reduced-precision matmuls'.",
+        "docs/performance.md, 'Reduced-precision matmuls'.",
         choices=MATMUL_PRECISIONS,
         process=True,
     )

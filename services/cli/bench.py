@@ -64,14 +64,15 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         "--threads",
         type=int,
         default=1,
-        help="torch intra-op threads (default: 1; above 1 sets OMP_WAIT_POLICY=ACTIVE, see README 'Threads')",
+        help="torch intra-op threads (default: 1; above 1 sets OMP_WAIT_POLICY=ACTIVE, "
+        "see docs/performance.md 'Threads')",
     )
     p.add_argument(
         "--matmul-precision",
         default="highest",
         choices=MATMUL_PRECISIONS,
         help="float32 matmul precision of the learner and of the reference matmul (default: highest; "
-        "see README 'Reduced-precision matmuls')",
+        "see docs/performance.md 'Reduced-precision matmuls')",
     )
     p.add_argument("--seconds", type=float, default=5.0, help="measuring time per figure (default: 5)")
     p.add_argument(
@@ -126,7 +127,7 @@ def _add_data(sub: argparse._SubParsersAction) -> None:
         help="datasets (default: hopper-random,hopper-medium,maze; zoo-based ones need a trained zoo)",
     )
     p.add_argument("--size", type=int, default=20_000, help="transitions per dataset (default: 20000)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="generation seed (default: 0)")
     p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     p.set_defaults(func=cmd_data)
 

@@ -1,4 +1,5 @@
-"""``a2pr data``: make, list, inspect and draw the D4RL-style datasets."""
+"""``a2pr data``: make, list, inspect and draw the D4RL-style datasets, and push a dataset file
+to a learner's data directory (a compose stack's volume or a local directory)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,10 @@ import shlex
 import sys
 from pathlib import Path
 
+DATA_DIR_HELP = "dataset directory (default: $A2PR_DATA_DIR or ~/.cache/a2pr/datasets)"
+#: Where the compose stack's learner reads datasets (docker-compose.yml: learner --data-dir).
+COMPOSE_DATA_DIR = "/data/datasets"
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("data", help="make, list, inspect and plot datasets")
@@ -16,32 +21,65 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     make = sub.add_parser("make", help="make dataset NAME (reused from the cache unless --force)")
     make.add_argument("name", help="e.g. hopper-medium-replay, walker2d-mixed, maze (see `a2pr data list`)")
     make.add_argument("--size", type=int, default=None, help="transitions (default: the dataset's D4RL size)")
-    make.add_argument("--seed", type=int, default=0)
+    make.add_argument(
+        "--seed", type=int, default=0, help="generation seed; a name and seed give identical arrays (default: 0)"
+    )
     make.add_argument("--force", action="store_true", help="regenerate even if cached")
-    make.add_argument("--format", dest="fmt", choices=("hdf5", "minari"), default="hdf5")
-    make.add_argument("--data-dir", type=Path, default=None, help="default: $A2PR_DATA_DIR or ~/.cache/a2pr/datasets")
-    make.add_argument("--no-progress", action="store_true")
+    make.add_argument(
+        "--format",
+        dest="fmt",
+        choices=("hdf5", "minari"),
+        default="hdf5",
+        help="hdf5 (default): D4RL's layout; minari: a Minari dataset (needs a2pr[minari])",
+    )
+    make.add_argument("--data-dir", type=Path, default=None, help=DATA_DIR_HELP)
+    make.add_argument("--no-progress", action="store_true", help="no progress bar")
     make.set_defaults(func=_make)
 
     ls = sub.add_parser("list", help="the datasets the factory can make, and which are cached")
-    ls.add_argument("--data-dir", type=Path, default=None)
+    ls.add_argument("--data-dir", type=Path, default=None, help=DATA_DIR_HELP)
     ls.set_defaults(func=_list)
 
     info = sub.add_parser("info", help="keys, shapes and metadata of a dataset (name or path)")
-    info.add_argument("name_or_path")
-    info.add_argument("--size", type=int, default=None)
-    info.add_argument("--seed", type=int, default=0)
-    info.add_argument("--data-dir", type=Path, default=None)
+    info.add_argument("name_or_path", help="a factory name (hopper-medium, maze, ...) or a dataset file")
+    info.add_argument("--size", type=int, default=None, help="the size it was made with (default: its D4RL size)")
+    info.add_argument("--seed", type=int, default=0, help="the seed it was made with (default: 0)")
+    info.add_argument("--data-dir", type=Path, default=None, help=DATA_DIR_HELP)
     info.add_argument("--json", action="store_true", help="print the metadata as JSON")
     info.set_defaults(func=_info)
 
     plot = sub.add_parser("plot", help="draw a dataset (only `maze` for now) to a PNG")
-    plot.add_argument("name", choices=("maze",))
-    plot.add_argument("--out", type=Path, default=Path("maze.png"))
-    plot.add_argument("--size", type=int, default=None)
-    plot.add_argument("--seed", type=int, default=0)
-    plot.add_argument("--data-dir", type=Path, default=None)
+    plot.add_argument("name", choices=("maze",), help="the dataset to draw (made if missing)")
+    plot.add_argument("--out", type=Path, default=Path("maze.png"), help="PNG to write (default: maze.png)")
+    plot.add_argument("--size", type=int, default=None, help="transitions (default: its D4RL size)")
+    plot.add_argument("--seed", type=int, default=0, help="generation seed (default: 0)")
+    plot.add_argument("--data-dir", type=Path, default=None, help=DATA_DIR_HELP)
     plot.set_defaults(func=_plot)
+
+    push = sub.add_parser(
+        "push",
+        help="check a dataset file and copy it into a learner's data directory (the compose stack's by default)",
+        description="Validates FILE as a2pr train would (keys, lengths, dtypes, finite values), checks that "
+        "its name is one a learner accepts, then copies it into the learner's data directory: with "
+        "`docker compose cp` into the running compose stack's datasets volume (/data/datasets), or with "
+        "--data-dir into a local learner's directory. Then: a2pr submit --dataset NAME.",
+    )
+    push.add_argument("file", type=Path, help="a D4RL-layout .hdf5/.h5 or .npz file")
+    push.add_argument("--name", default=None, help="its name in the data directory (default: the file's name)")
+    push.add_argument(
+        "--data-dir",
+        type=Path,
+        default=None,
+        help="copy into this local directory (a2pr learner serve --data-dir) instead of the compose stack",
+    )
+    push.add_argument(
+        "--compose-file",
+        type=Path,
+        default=None,
+        help="the stack's docker-compose.yml (default: docker compose's own lookup from the current directory)",
+    )
+    push.add_argument("--service", default="learner", help="the compose service of the learner (default: learner)")
+    push.set_defaults(func=_push)
     parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
 
 
@@ -176,4 +214,46 @@ def _plot(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(out)
+    return 0
+
+
+def _push(args: argparse.Namespace) -> int:
+    import re
+    import shutil
+    import subprocess
+
+    from a2pr_core.config import API_DATASET_NAME_PATTERN, API_DATASET_NAMES
+    from a2pr_core.data import DatasetError, DatasetNotFound, load_dataset_file
+
+    name = args.name or args.file.name
+    if not re.fullmatch(API_DATASET_NAME_PATTERN, name) or ".." in name:
+        print(f"a2pr data push: --name: expected {API_DATASET_NAMES}, got {name!r}", file=sys.stderr)
+        return 2
+    if not name.lower().endswith((".hdf5", ".h5", ".npz")):
+        name += args.file.suffix.lower()
+    try:
+        dataset = load_dataset_file(args.file)  # the learner would refuse the run later; refuse it now
+    except (DatasetError, DatasetNotFound) as exc:
+        print(f"a2pr data push: {exc}", file=sys.stderr)
+        return 2
+    if args.data_dir is not None:
+        target = args.data_dir / name
+        args.data_dir.mkdir(parents=True, exist_ok=True)
+        partial = target.with_name(f".{name}.partial")
+        shutil.copyfile(args.file, partial)
+        partial.replace(target)  # a learner never sees half a file
+        where = str(target)
+    else:
+        compose = ["docker", "compose", *(["-f", str(args.compose_file)] if args.compose_file else [])]
+        where = f"{args.service}:{COMPOSE_DATA_DIR}/{name}"
+        try:
+            r = subprocess.run([*compose, "cp", str(args.file), where], check=False)
+        except FileNotFoundError:
+            print("a2pr data push: docker is not installed (or use --data-dir DIR)", file=sys.stderr)
+            return 2
+        if r.returncode != 0:
+            print(f"a2pr data push: docker compose cp failed (exit {r.returncode}); is the stack up?", file=sys.stderr)
+            return 1
+    print(f"pushed {args.file} ({len(dataset)} transitions) to {where}")
+    print(f"train on it: a2pr submit --task TASK --dataset {name}")
     return 0

@@ -72,7 +72,7 @@ def add_server_arguments(p: argparse.ArgumentParser) -> None:
         default="highest",
         choices=MATMUL_PRECISIONS,
         help="float32 matmul precision of every run: highest (default, exact), high (TF32 on CUDA), "
-        "medium (also bfloat16 on CPUs with AMX); see README 'Reduced-precision matmuls'",
+        "medium (also bfloat16 on CPUs with AMX); see docs/performance.md 'Reduced-precision matmuls'",
     )
     from services.security.cli import add_server_security_arguments
 

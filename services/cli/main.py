@@ -79,7 +79,7 @@ def preset_omp_wait_policy(argv: Sequence[str]) -> None:
     One thread (the default) keeps a2pr_core's ``PASSIVE``: idle workers sleep, which is what
     survives a shared machine. Several threads get ``ACTIVE``: with sleeping workers every
     parallel op pays a wake-up, and on the 2-core development machine two PASSIVE threads were
-    2x *slower* than one even when it was idle (README, "Threads"). A value the user set wins.
+    2x *slower* than one even when it was idle (docs/performance.md, "Threads"). A value the user set wins.
     """
     for i, tok in enumerate(argv):
         if tok == "--threads" and i + 1 < len(argv):

@@ -68,11 +68,13 @@ def add_config_arguments(
     defaults: Mapping[str, Any] | None = None,
     server_defaults: Collection[str] = (),
     config_cls: type | None = None,
+    api: bool = False,
 ) -> None:
     """One option per field of ``config_cls`` in ``fields``, typed, bounded and documented by
     the field's metadata (doc, choices, min/max). Its default is ``defaults[name]``, else the
     field's own; a name in ``server_defaults`` defaults to None (the server applies the
-    field's default), and its help still says which."""
+    field's default), and its help still says which. ``api``: the options of a request to a
+    learner, whose help is a field's ``api_doc`` where it has one (what the learner accepts)."""
     hints = typing.get_type_hints(config_cls) if config_cls is not None else {}
     for f in fields:
         meta = f.metadata
@@ -85,7 +87,7 @@ def add_config_arguments(
         shown = (defaults or {}).get(f.name, own)
         default = (defaults or {}).get(f.name, None if f.name in server_defaults else own)
         bounds = _bounds(meta)
-        text = meta.get("doc", "").replace("%", "%%")
+        text = meta.get("api_doc" if api and "api_doc" in meta else "doc", "").replace("%", "%%")
         help_text = f"{text} ({bounds + '; ' if bounds else ''}default: {_shown(shown)})"
         kind = hints.get(f.name, type(own))
         if f.name == "overrides":

@@ -31,7 +31,7 @@ def add_spec_arguments(p: argparse.ArgumentParser, defaults: dict[str, Any] | No
 
     sent = ("algo", "task", "steps", "dataset", "noise_sigmas", "overrides")
     server = [f.name for f in _api_fields() if f.name not in sent]
-    add_config_arguments(p, _api_fields(), defaults, server_defaults=server, config_cls=TrainConfig)
+    add_config_arguments(p, _api_fields(), defaults, server_defaults=server, config_cls=TrainConfig, api=True)
     p.add_argument(
         "--evaluate-in-learner",
         action="store_true",
@@ -239,16 +239,29 @@ def cmd_stop(args: argparse.Namespace) -> int:
     return 0
 
 
+EXPORT_FORMATS = ("csv", "tensorboard")
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     from services.telemetry.export import export_csv
     from services.telemetry.mcap_sink import segment_paths
 
+    if args.format is None:
+        print(f"a2pr runs export: --format: expected one of {', '.join(EXPORT_FORMATS)}", file=sys.stderr)
+        return 2
     root = args.root or default_root()
     run_dir = Path(root) / "runs" / args.run
     if "/" in args.run or ".." in args.run or not segment_paths(run_dir):
         print(f"a2pr runs export: no MCAP files for run {args.run!r} under {root}/runs", file=sys.stderr)
         return 1
     topics = args.topic or None
+    if args.format == "tensorboard":
+        from services.telemetry.tensorboard_sink import export_tensorboard
+
+        log_dir = args.out if args.out is not None else Path("runs") / "tensorboard"
+        scalars = export_tensorboard(run_dir, log_dir, topics)
+        print(f"wrote {scalars} scalars to {log_dir / args.run} (tensorboard --logdir {log_dir})", file=sys.stderr)
+        return 0
     if args.out is None or str(args.out) == "-":
         rows = export_csv(run_dir, sys.stdout, topics)
     else:
@@ -292,25 +305,43 @@ def register(sub: argparse._SubParsersAction) -> None:
     ls.set_defaults(func=cmd_list)
     show = runs_sub.add_parser("show", help="one run as JSON")
     learner_option(show)
-    show.add_argument("run")
+    show.add_argument("run", help="run id")
     show.set_defaults(func=cmd_show)
     evals = runs_sub.add_parser("evals", help="a run's recorded evaluation results, a table by step (ListEvaluations)")
     learner_option(evals)
-    evals.add_argument("run")
+    evals.add_argument("run", help="run id")
     evals.add_argument("--from-step", type=int, default=0, help="only checkpoints with step >= this")
     evals.add_argument("--json", action="store_true", help="one JSON object per result, and the skipped steps")
     evals.set_defaults(func=cmd_evals)
     stop = runs_sub.add_parser("stop", help="stop a run after its current step (it checkpoints)")
     learner_option(stop)
-    stop.add_argument("run")
+    stop.add_argument("run", help="run id")
     stop.set_defaults(func=cmd_stop)
-    export = runs_sub.add_parser("export", help="a run's MCAP telemetry as CSV (read from the learner's root)")
-    export.add_argument("run")
-    export.add_argument("--csv", action="store_true", required=True, help="CSV output (the only format)")
+    export = runs_sub.add_parser(
+        "export",
+        help="a run's MCAP telemetry as CSV or TensorBoard event files (read from the learner's root)",
+        description="Reads the run's MCAP segments from the learner's root (no server needed). "
+        "--format csv: one row per message; --format tensorboard: its training and evaluation "
+        "scalars as a TensorBoard event file under OUT/RUN_ID (tensorboard --logdir OUT).",
+    )
+    export.add_argument("run", help="run id")
+    export.add_argument(
+        "--format",
+        choices=EXPORT_FORMATS,
+        default=None,
+        help="csv (a table) or tensorboard (an event file; needs a2pr[tensorboard]); required",
+    )
+    # The spelling of earlier releases (CSV was the only format): kept working, not shown.
+    export.add_argument("--csv", dest="format", action="store_const", const="csv", help=argparse.SUPPRESS)
     export.add_argument(
         "--root", type=Path, default=None, help="learner root (default: $A2PR_LEARNER_ROOT or ./runs/learner)"
     )
-    export.add_argument("--out", type=Path, default=None, help="output file (default: stdout)")
+    export.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="csv: the output file (default: stdout); tensorboard: the log directory (default: runs/tensorboard)",
+    )
     export.add_argument("--topic", action="append", default=[], help="only this topic (repeatable), e.g. /eval/returns")
     export.set_defaults(func=cmd_export)
     runs.set_defaults(func=lambda args: (runs.print_help(), 2)[1])

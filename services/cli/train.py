@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from a2pr_core.config import ConfigError, TrainConfig
-from services.cli.options import add_config_arguments, config_values
+from services.cli.options import add_config_arguments, config_values, parse_sigmas
 
 
 def _seed_list(text: str) -> list[int]:
@@ -56,12 +56,21 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="evaluate a checkpoint: returns, normalized score, value estimates",
         description="Evaluate a checkpoint file on its task's environment.",
     )
-    e.add_argument("checkpoint", type=Path)
-    e.add_argument("--episodes", type=int, default=10)
+    e.add_argument("checkpoint", type=Path, help="a checkpoint file (OUT/checkpoints/step_XXXXXXXX.a2pr)")
+    e.add_argument("--episodes", type=int, default=10, help="deterministic episodes per evaluation (default: 10)")
     e.add_argument("--seed", type=int, default=None, help="evaluation seed (default: the run's seed)")
     e.add_argument("--mc-states", type=int, default=0, help="also estimate value error from N initial states")
-    e.add_argument("--noise-sigma", type=float, default=0.0, help="Gaussian noise on observations")
-    e.add_argument("--device", default="cpu")
+    e.add_argument(
+        "--noise-sigmas",
+        type=parse_sigmas,
+        default=[],
+        metavar="X,Y",
+        help="also evaluate with Gaussian noise of these std devs on the observations, one report per "
+        "sigma (default: none)",
+    )
+    # The spelling of earlier releases, one sigma: kept working, not shown.
+    e.add_argument("--noise-sigma", dest="noise_sigmas", type=parse_sigmas, help=argparse.SUPPRESS)
+    e.add_argument("--device", default="cpu", help="torch device to load the policy on: cpu, cuda, cuda:N or mps")
     e.add_argument("--json", action="store_true", help="print JSON")
     e.set_defaults(func=cmd_eval)
 
@@ -150,24 +159,31 @@ def cmd_eval(args: argparse.Namespace) -> int:
         return 2
     seed = args.seed if args.seed is not None else int(ckpt.train_config.get("seed", 0))
     policy = ckpt.policy
-    report = evaluate_returns(
-        policy,
-        ckpt.env_id,
-        args.episodes,
-        seed,
-        ckpt.ref_min_score,
-        ckpt.ref_max_score,
-        step=ckpt.step,
-        noise_sigma=args.noise_sigma,
-    )
+
+    def returns(sigma: float) -> dict[str, float]:
+        report = evaluate_returns(
+            policy,
+            ckpt.env_id,
+            args.episodes,
+            seed,
+            ckpt.ref_min_score,
+            ckpt.ref_max_score,
+            step=ckpt.step,
+            noise_sigma=sigma,
+        )
+        return dict(report.metrics)
+
     out: dict[str, Any] = {
         "checkpoint": str(args.checkpoint),
         "step": ckpt.step,
         "algo": ckpt.algo,
         "task": ckpt.task,
         "env_id": ckpt.env_id,
-        **report.metrics,
+        **returns(0.0),
     }
+    noisy = {sigma: returns(sigma) for sigma in args.noise_sigmas}
+    if noisy:
+        out["noisy"] = [{"noise_sigma": sigma, **metrics} for sigma, metrics in noisy.items()]
     if args.mc_states:
         v = value_report(ckpt.step, monte_carlo_values(policy, ckpt.env_id, ckpt.gamma, range(args.mc_states), seed))
         out.update(v.metrics)
@@ -176,10 +192,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     else:
         print(
             f"{ckpt.algo} {ckpt.task} step {ckpt.step}: normalized score {out['normalized_score']:.1f} "
-            f"(return {out['mean_return']:.1f} +- {out['std_return']:.1f} over {args.episodes} episodes"
-            + (f", noise sigma {args.noise_sigma}" if args.noise_sigma else "")
-            + ")"
+            f"(return {out['mean_return']:.1f} +- {out['std_return']:.1f} over {args.episodes} episodes)"
         )
+        for sigma, m in noisy.items():
+            print(
+                f"noise sigma {sigma:g}: normalized score {m['normalized_score']:.1f} "
+                f"(return {m['mean_return']:.1f} +- {m['std_return']:.1f})"
+            )
         if args.mc_states:
             print(
                 f"value estimate {out['q_estimate_mean']:.2f} vs Monte-Carlo true {out['mc_true_mean']:.2f} "

@@ -145,7 +145,7 @@ def cmd_up(args: argparse.Namespace) -> int:
             for f in final.mcap_files:
                 print(
                     f"MCAP      {server.handler.root_dir / f}   (Foxglove, or: a2pr runs export {final.run_id} "
-                    f"--csv --root {server.handler.root_dir})"
+                    f"--format csv|tensorboard --root {server.handler.root_dir})"
                 )
             if server.metrics_url:
                 print(f"metrics   {server.metrics_url}  (learner)")

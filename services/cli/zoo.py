@@ -33,14 +33,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument(
         "--no-ship", action="store_true", help="lean: only train; ship later with `a2pr zoo finalize ENV`"
     )
-    train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--snapshot-every", type=int, default=5_000)
+    train.add_argument("--seed", type=int, default=0, help="SAC seed (default: 0)")
+    train.add_argument(
+        "--snapshot-every", type=int, default=5_000, help="env steps between saved and evaluated actors (default: 5000)"
+    )
     train.add_argument("--eval-episodes", type=int, default=10, help="episodes of each snapshot's evaluation")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.set_defaults(func=_train)
 
     finalize = sub.add_parser("finalize", help="re-pick expert/medium from ENV's saved snapshots")
-    finalize.add_argument("env")
+    finalize.add_argument("env", help="hopper, halfcheetah, walker2d or ant")
     finalize.add_argument(
         "--run-dir",
         type=Path,
@@ -72,7 +74,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=1_000_000,
         help="a run short of this is titled 'in progress' (default: 1000000)",
     )
-    curves.add_argument("--out", type=Path, default=Path("zoo_curves.png"))
+    curves.add_argument(
+        "--out", type=Path, default=Path("zoo_curves.png"), help="PNG to write (default: zoo_curves.png)"
+    )
     curves.set_defaults(func=_curves)
 
     rebuild = sub.add_parser(
@@ -85,12 +89,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     rebuild.add_argument("envs", nargs="*", help="default: every env with a shipped zoo")
     rebuild.add_argument("--record", action="store_true", help="write the digests to zoo/ENV/datasets.json")
     rebuild.add_argument("--size", type=int, default=None, help="shrink every dataset (quick checks)")
-    rebuild.add_argument("--data-dir", type=Path, default=None)
-    rebuild.add_argument("--no-progress", action="store_true")
+    rebuild.add_argument(
+        "--data-dir",
+        type=Path,
+        default=None,
+        help="dataset directory (default: $A2PR_DATA_DIR or ~/.cache/a2pr/datasets)",
+    )
+    rebuild.add_argument("--no-progress", action="store_true", help="no progress bar")
     rebuild.set_defaults(func=_rebuild)
 
     ls = sub.add_parser("list", help="the zoo's policies and their returns")
-    ls.add_argument("--json", action="store_true")
+    ls.add_argument("--json", action="store_true", help="print the table as JSON")
     ls.set_defaults(func=_list)
     parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
 

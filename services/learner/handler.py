@@ -26,7 +26,14 @@ from typing import Any, Literal
 import torch
 
 from a2pr_core.checkpoint import checkpoint_path, list_checkpoints
-from a2pr_core.config import ConfigError, TrainConfig, config_to_dict, short_name
+from a2pr_core.config import (
+    API_DATASET_NAME_PATTERN,
+    API_DATASET_NAMES,
+    ConfigError,
+    TrainConfig,
+    config_to_dict,
+    short_name,
+)
 from a2pr_core.data import load_dataset
 from a2pr_core.data.factory import catalog
 from a2pr_core.data.paths import default_data_dir
@@ -67,7 +74,7 @@ MAX_RESULTS_PER_REPORT = 1000
 MAX_SKIPPED_PER_REPORT = 10_000
 MAX_PAGE_SIZE = 1000
 _RUN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
-_DATASET_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+-]{0,254}")
+_DATASET_NAME = re.compile(API_DATASET_NAME_PATTERN)
 _DATASET_SUFFIXES = (".hdf5", ".h5", ".npz")
 # An absolute POSIX path of two or more parts; group 1 is its last part.
 _ABSOLUTE_PATH = re.compile(r"(?<![\w.~<>:/-])/(?:[^\s'\"/:,()]+/)+([^\s'\"/:,()]*)")
@@ -297,8 +304,7 @@ class LearnerHandler:
         if not isinstance(name, str) or not _DATASET_NAME.fullmatch(name) or ".." in name:
             raise InvalidArgument(
                 field,
-                f"expected a file name in the learner's data directory or a dataset factory name "
-                f"(letters, digits, '.', '_', '+', '-'; no path separators or '..'), got {_short(name)}",
+                f"expected {API_DATASET_NAMES}, got {_short(name)}",
             )
         candidates = [self.data_dir / name]
         if not name.lower().endswith(_DATASET_SUFFIXES):

@@ -1,5 +1,6 @@
 """The run-setting flags of ``a2pr train``, ``submit`` and ``up`` are generated from TrainConfig:
-one flag per field, with its choices, bounds, default and doc."""
+one flag per field, with its choices, bounds, default and doc (for submit and up, the learner's
+``api_doc`` where a field has one)."""
 
 from __future__ import annotations
 
@@ -36,7 +37,9 @@ def test_one_flag_per_setting_with_its_metadata(command: str, fields) -> None:
     flags = _flags(_subparser(command))
     for f in fields:
         action = flags[flag_name(f.name)]
-        assert f.metadata["doc"].split(" (")[0].replace("%", "%%")[:30] in action.help, (f.name, action.help)
+        # A request to a learner shows what the learner accepts (api_doc) where that is less.
+        doc = f.metadata.get("api_doc", f.metadata["doc"]) if command != "train" else f.metadata["doc"]
+        assert doc.split(" (")[0].replace("%", "%%")[:30] in action.help, (f.name, action.help)
         if "choices" in f.metadata:
             assert list(action.choices) == list(f.metadata["choices"])
         if "max" in f.metadata:
