@@ -183,7 +183,8 @@ services:
 volumes:
   # The learner's root: registry.sqlite and runs/<run_id>/ (checkpoints/ and the MCAP files).
   runs:
-  # Datasets the learner trains on (D4RL HDF5 or Minari), made by `a2pr data` or the factory.
+  # Datasets the learner trains on: D4RL-layout .hdf5/.npz files put here with `a2pr data push FILE`,
+  # and factory datasets the learner makes here on demand.
   datasets:
   prometheus-data:
   grafana-data:
