@@ -6,8 +6,8 @@ against viscous joint damping, so the top speed is ``gear / damping``). Three go
 default at (1, 1), (6, 1) and (1, 6) with rewards 4, 2 and 1 (docs/algorithm.md section 6):
 reaching one (centre within ``goal_radius``) pays its reward and terminates the episode; every
 other step pays 0. The default start (4, 4) is 4.24 from the reward-4 goal and 3.61 from the
-two others, so the best goal is not the nearest. Episodes are truncated after
-``max_episode_steps``.
+two others, so the best goal is not the nearest; ``a2pr/MultiTargetMazeBehind-v0`` starts at
+``BEHIND_START`` instead. Episodes are truncated after ``max_episode_steps``.
 """
 
 from __future__ import annotations
@@ -23,8 +23,21 @@ from gymnasium import spaces
 DEFAULT_GOALS: tuple[tuple[float, float], ...] = ((1.0, 1.0), (6.0, 1.0), (1.0, 6.0))
 DEFAULT_GOAL_REWARDS: tuple[float, ...] = (4.0, 2.0, 1.0)
 DEFAULT_START: tuple[float, float] = (4.0, 4.0)
+# The ``maze-behind`` layout: the same arena, goals and rewards, the start on the diagonal
+# between the reward-4 goal and the two others, so that the reward-4 goal lies behind the way the
+# data's majority heads from the start (2.12 away, the others 3.81). docs/results.md ("A maze
+# that can decide its claim") gives the reason and the dataset's start-action table.
+BEHIND_START: tuple[float, float] = (2.5, 2.5)
 ARENA_SIZE = 7.0  # the free space is [0, ARENA_SIZE]^2
 AGENT_RADIUS = 0.2
+
+
+def layout_start(env_id: str) -> tuple[float, float]:
+    """The start of the registered maze environment ``env_id`` (its ``start`` argument)."""
+    import a2pr_core.envs.registration  # noqa: F401  (the a2pr/* ids)
+
+    x, y = gym.spec(env_id).kwargs.get("start", DEFAULT_START)
+    return (float(x), float(y))
 
 
 def _mjcf(gear: float, damping: float, timestep: float, goals: Sequence[Sequence[float]] | np.ndarray) -> str:

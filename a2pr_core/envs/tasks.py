@@ -36,6 +36,11 @@ ENVIRONMENTS: dict[str, EnvironmentSpec] = {
     # controller to the reward-4 goal returns 4.0.
     "maze": EnvironmentSpec("maze", "a2pr/MultiTargetMaze-v0", 0.0, 4.0),
 }
+# Maze tasks on another layout than the default's (the other maze-* tasks are dataset variants
+# on the default layout): the same goals and rewards, so the same reference scores.
+MAZE_LAYOUTS: dict[str, EnvironmentSpec] = {
+    "maze-behind": EnvironmentSpec("maze", "a2pr/MultiTargetMazeBehind-v0", 0.0, 4.0),
+}
 
 # Dataset kinds a task may name. "mixed" is the paper's 99% random + 1% expert data.
 DATASET_KINDS: tuple[str, ...] = (
@@ -78,7 +83,7 @@ def parse_task(name: str) -> TaskSpec:
     base = _VERSION_SUFFIX.sub("", name.strip().lower())
     if base == "maze" or base.startswith("maze-"):
         kind = base[len("maze-") :] if base.startswith("maze-") else "maze"
-        return TaskSpec(name=base, env=ENVIRONMENTS["maze"], kind=kind)
+        return TaskSpec(name=base, env=MAZE_LAYOUTS.get(base, ENVIRONMENTS["maze"]), kind=kind)
     env_name, _, kind = base.partition("-")
     if env_name not in ENVIRONMENTS or kind not in DATASET_KINDS:
         raise ValueError(

@@ -292,11 +292,26 @@ ARM_COLORS = {"a2pr": "#d62728", "td3bc": "#1f77b4", "iql": "#2ca02c"}
 MAZE_GOAL_COLORS = {0: "#d62728", 1: "#1f77b4", 2: "#2ca02c", -1: "#7f7f7f"}
 
 
-def _draw_maze(ax: Any, trajectories: Sequence[np.ndarray], colors: Sequence[str], title: str, alpha: float) -> None:
+def maze_dataset_start(ds: Dataset) -> tuple[float, float]:
+    """The start of the layout a maze dataset was collected on (older files: the default's)."""
+    from a2pr_core.envs.maze import DEFAULT_START
+
+    x, y = ds.metadata.get("maze", {}).get("start", DEFAULT_START)
+    return (float(x), float(y))
+
+
+def _draw_maze(
+    ax: Any,
+    trajectories: Sequence[np.ndarray],
+    colors: Sequence[str],
+    title: str,
+    alpha: float,
+    start: Sequence[float],
+) -> None:
     """The walled arena, goals with their rewards, the start and the trajectories, on ``ax``."""
     from matplotlib.patches import Circle, Rectangle
 
-    from a2pr_core.envs.maze import ARENA_SIZE, DEFAULT_GOAL_REWARDS, DEFAULT_GOALS, DEFAULT_START
+    from a2pr_core.envs.maze import ARENA_SIZE, DEFAULT_GOAL_REWARDS, DEFAULT_GOALS
 
     ax.add_patch(Rectangle((0, 0), ARENA_SIZE, ARENA_SIZE, fill=False, lw=3, ec="#444"))
     for traj, color in zip(trajectories, colors):
@@ -306,7 +321,7 @@ def _draw_maze(ax: Any, trajectories: Sequence[np.ndarray], colors: Sequence[str
         ax.add_patch(Circle(g, 0.5, color="#999", alpha=0.3, lw=0))
         ax.plot(*g, marker="*", ms=13, color="gold", mec="k", mew=0.6, zorder=5)
         ax.annotate(f"r={r:g}", g, textcoords="offset points", xytext=(7, 7), fontsize=9, weight="bold")
-    ax.plot(*DEFAULT_START, marker="o", ms=7, color="k", zorder=5)
+    ax.plot(*start, marker="o", ms=7, color="k", zorder=5)
     ax.set_xlim(-0.3, ARENA_SIZE + 0.3)
     ax.set_ylim(-0.3, ARENA_SIZE + 0.3)
     ax.set_aspect("equal")
@@ -319,9 +334,9 @@ def maze_start_actions(ds: Dataset, radius: float = 0.5) -> dict[str, Any]:
     from the start to each goal. At the start, a deterministic policy fitted by mean squared
     error (the BC term of TD3+BC, and of A2PR's actor) regresses to this mean, not to the
     majority's mode; where it goes from there depends on the states it then reaches."""
-    from a2pr_core.envs.maze import DEFAULT_GOALS, DEFAULT_START
+    from a2pr_core.envs.maze import DEFAULT_GOALS
 
-    start = np.asarray(DEFAULT_START, dtype=np.float64)
+    start = np.asarray(maze_dataset_start(ds), dtype=np.float64)
     near = np.linalg.norm(ds.observations[:, :2] - start, axis=1) < radius
     mean = ds.actions[near].astype(np.float64).mean(0)
     cos = []
@@ -363,6 +378,7 @@ def maze_figure(results: list[dict[str, Any]], out_png: Path, title: str, task: 
         [MAZE_GOAL_COLORS.get(int(g), MAZE_GOAL_COLORS[-1]) for g in goals],
         f"dataset {task}: all {len(trajs)} trajectories\n(colour: the goal each heads to)",
         alpha=0.15,
+        start=maze_dataset_start(dataset),
     )
     shares = maze_goal_shares(results, task)
     for ax, arm in zip(axes[0][1:], arms):
@@ -375,6 +391,7 @@ def maze_figure(results: list[dict[str, Any]], out_png: Path, title: str, task: 
             [MAZE_GOAL_COLORS.get(g, MAZE_GOAL_COLORS[-1]) for g in reached],
             f"{arm}: {len(tr)} episodes, seeds {seeds}\nreward-4 goal in {shares[arm]['reward 4']:.0%}",
             alpha=0.25,
+            start=maze_dataset_start(dataset),
         )
     handles = [
         Line2D([], [], color=MAZE_GOAL_COLORS[g], lw=2, label=label)

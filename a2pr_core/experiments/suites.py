@@ -162,7 +162,7 @@ IQL_DETERMINISTIC = Arm(
 )
 _ENVS = ("hopper", "halfcheetah", "walker2d")
 # The maze's dataset variants (a2pr_core/data/factory/maze_data.py MAZE_VARIANTS), as tasks.
-MAZE_BUDGET_TASKS = ("maze-tight", "maze", "maze-wide")
+MAZE_BUDGET_TASKS = ("maze-tight", "maze", "maze-wide", "maze-behind")
 
 SUITES: dict[str, Suite] = {
     s.name: s
@@ -176,7 +176,8 @@ SUITES: dict[str, Suite] = {
             ("maze",),
             quick_steps_factor=1.0,
             record_trajectories=True,
-            # The three behaviour spreads fixed before any budget run (docs/results.md, "Maze variants").
+            # The three behaviour spreads fixed before any budget run (docs/results.md, "Maze variants"),
+            # then the maze-behind layout, fixed before any run of it ("A maze that can decide its claim").
             profile_tasks=(("budget", MAZE_BUDGET_TASKS),),
         ),
         Suite(

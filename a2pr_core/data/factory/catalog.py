@@ -29,7 +29,7 @@ from a2pr_core.data.factory import zoo
 from a2pr_core.data.factory.collect import FIELDS, Transitions, collect
 from a2pr_core.data.factory.policies import BatchPolicy, UniformPolicy
 from a2pr_core.data.paths import atomic_path, default_data_dir
-from a2pr_core.envs.tasks import ENVIRONMENTS, action_box, make_env, normalized_score
+from a2pr_core.envs.tasks import ENVIRONMENTS, action_box, make_env, normalized_score, parse_task
 from a2pr_core.extras import require
 
 logger = logging.getLogger(__name__)
@@ -93,11 +93,11 @@ def list_datasets() -> list[DatasetInfo]:
             )
     from a2pr_core.data.factory.maze_data import MAZE_DEFAULT_SIZE, MAZE_VARIANT_TEXT
 
-    for name, spread in MAZE_VARIANT_TEXT.items():  # issue 16's spread variants
+    for name, spread in MAZE_VARIANT_TEXT.items():  # the behaviour's spreads, and a second layout
         out.append(
             DatasetInfo(
                 name,
-                ENVIRONMENTS["maze"].env_id,
+                parse_task(name).env_id,
                 "maze",
                 MAZE_DEFAULT_SIZE,
                 "multiple-target maze: noisy scripted controllers to (1,1), (6,1), (1,6) "
@@ -448,9 +448,12 @@ def _stamp(metadata: dict) -> dict:
 
 def _generate_maze(size: int, seed: int, progress: bool, name: str = "maze") -> tuple[Transitions, dict]:
     from a2pr_core.data.factory.maze_data import collect_maze, maze_variant
+    from a2pr_core.envs.maze import layout_start
 
-    transitions, stats = collect_maze(size, seed, controller=maze_variant(name), progress=progress)
-    spec = ENVIRONMENTS["maze"]
+    spec = parse_task(name).env
+    transitions, stats = collect_maze(
+        size, seed, controller=maze_variant(name), start=layout_start(spec.env_id), progress=progress
+    )
     returns = _summary(transitions.episode_returns)
     metadata = {
         "env_id": spec.env_id,

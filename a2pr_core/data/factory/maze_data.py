@@ -17,7 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from a2pr_core.data.factory.collect import DTYPES, FIELDS, Transitions
-from a2pr_core.envs.maze import DEFAULT_GOALS, MultiTargetMazeEnv
+from a2pr_core.envs.maze import DEFAULT_GOALS, DEFAULT_START, MultiTargetMazeEnv
 
 # Target shares of the data heading to (1, 1), (6, 1), (1, 6) (docs/algorithm.md section 6).
 MAZE_SHARES: tuple[float, ...] = (0.05, 0.45, 0.50)
@@ -48,11 +48,14 @@ MAZE_VARIANTS: dict[str, ControllerConfig] = {
     "maze-tight": ControllerConfig(noise_sigma=0.1, waypoint_offset_std=0.2),
     "maze": ControllerConfig(),
     "maze-wide": ControllerConfig(noise_sigma=0.6, waypoint_offset_std=1.6),
+    # The default spread on the maze-behind layout (a2pr_core/envs/maze.py BEHIND_START).
+    "maze-behind": ControllerConfig(),
 }
 MAZE_VARIANT_TEXT: dict[str, str] = {
     "maze-tight": "each goal's behaviour a narrow lane (OU sigma 0.1, waypoint offset std 0.2)",
     "maze": "the default spread (OU sigma 0.35, waypoint offset std 0.8)",
     "maze-wide": "each goal's behaviour fanned out (OU sigma 0.6, waypoint offset std 1.6)",
+    "maze-behind": "the default spread, from the start (2.5, 2.5): the reward-4 goal behind the majority's way",
 }
 
 
@@ -103,13 +106,14 @@ def collect_maze(
     *,
     shares: tuple[float, ...] = MAZE_SHARES,
     controller: ControllerConfig = ControllerConfig(),
+    start: tuple[float, float] = DEFAULT_START,
     progress: bool = True,
 ) -> tuple[Transitions, dict]:
     """The maze dataset and its share statistics (``episode_goals``: the goal each episode heads to);
-    ``controller``: the behaviour's spread (``MAZE_VARIANTS``)."""
+    ``controller``: the behaviour's spread (``MAZE_VARIANTS``); ``start``: the layout's start."""
     if n_transitions <= 0:
         raise ValueError(f"n_transitions: expected a positive count, got {n_transitions}")
-    env = MultiTargetMazeEnv()
+    env = MultiTargetMazeEnv(start=start)
     if len(shares) != len(env.goals) or abs(sum(shares) - 1.0) > 1e-9:
         raise ValueError(f"shares: expected {len(env.goals)} shares summing to 1, got {shares}")
     root = np.random.SeedSequence(seed)
@@ -159,6 +163,7 @@ def collect_maze(
     n_eps = np.bincount(np.asarray(goals_of), minlength=len(shares))
     stats = {
         "goals": [list(map(float, g)) for g in DEFAULT_GOALS],
+        "start": [float(x) for x in start],
         "target_shares": list(shares),
         "shares_by_transitions": (counts / counts.sum()).tolist(),
         "shares_by_trajectories": (n_eps / n_eps.sum()).tolist(),

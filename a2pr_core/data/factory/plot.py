@@ -90,7 +90,11 @@ def plot_maze_dataset(path: Path, out_png: Path, *, max_trajectories: int = 400)
     if shares:
         title += " (" + " / ".join(f"{100 * s:.0f}%" for s in shares) + " of transitions)"
     return plot_maze_trajectories(
-        [trajs[i] for i in idx], out_png, title=title, colors=[_GOAL_COLORS[goals_of[i] % 3] for i in idx]
+        [trajs[i] for i in idx],
+        out_png,
+        title=title,
+        colors=[_GOAL_COLORS[goals_of[i] % 3] for i in idx],
+        start=meta.get("maze", {}).get("start", DEFAULT_START),
     )
 
 

@@ -64,7 +64,7 @@ def test_budget_profile_is_the_prefix_of_the_priority_order_that_fits():
     for name in profile_suites(profile):
         cells = SUITES[name].cells(profile)
         assert all(c.steps >= 100_000 for c in cells) and {c.seed for c in cells} == {0, 1, 2}
-    assert {c.task for c in SUITES["maze"].cells(profile)} == {"maze-tight", "maze", "maze-wide"}
+    assert {c.task for c in SUITES["maze"].cells(profile)} == {"maze-tight", "maze", "maze-wide", "maze-behind"}
     assert {c.task for c in SUITES["locomotion"].cells(profile)} == {
         f"{e}-{k}" for e in ("hopper", "halfcheetah", "walker2d") for k in ("medium-replay", "medium")
     }

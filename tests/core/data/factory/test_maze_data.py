@@ -105,3 +105,30 @@ def test_default_variant_is_the_unchanged_maze_dataset() -> None:
     b, _ = collect_maze(3000, seed=0, controller=maze_variant("maze"), progress=False)
     for k in a.data:
         np.testing.assert_array_equal(a.data[k], b.data[k])
+
+
+def test_maze_behind_puts_the_reward_4_goal_behind_the_data_mean_action(tmp_path) -> None:
+    """The maze-behind task: its environment starts at (2.5, 2.5), its dataset is collected from
+    there with the default spread, and the mean dataset action within 0.5 of the start points
+    away from the reward-4 goal (cosine <= 0.3; docs/results.md's table: -0.98 at 100k), while on
+    the default layout it points at it."""
+    from a2pr_core.data.factory.catalog import make_dataset
+    from a2pr_core.data.loaders import load_dataset_file
+    from a2pr_core.envs.maze import BEHIND_START, layout_start
+    from a2pr_core.envs.tasks import make_env, parse_task
+    from a2pr_core.experiments.report import maze_start_actions
+
+    spec = parse_task("maze-behind")
+    assert spec.env_id == "a2pr/MultiTargetMazeBehind-v0" and layout_start(spec.env_id) == BEHIND_START == (2.5, 2.5)
+    env = make_env(spec.env_id)
+    obs, _ = env.reset(seed=0)
+    assert np.all(np.abs(obs[:2] - np.asarray(BEHIND_START)) <= 0.1)
+    env.close()
+    cos = {}
+    for task in ("maze", "maze-behind"):
+        ds = load_dataset_file(make_dataset(task, size=20_000, seed=0, data_dir=tmp_path, progress=False))
+        np.testing.assert_allclose(ds.metadata["maze"]["shares_by_transitions"], MAZE_SHARES, atol=0.02)
+        assert ds.metadata["maze"]["reached_goal_rate"] > 0.97
+        assert ds.metadata["env_id"] == parse_task(task).env_id
+        cos[task] = maze_start_actions(ds)["cos"][0]
+    assert cos["maze-behind"] <= 0.3 and cos["maze"] >= 0.9, cos
