@@ -75,13 +75,16 @@ def add_server_arguments(p: argparse.ArgumentParser) -> None:
         "medium (also bfloat16 on CPUs with AMX); see docs/performance.md 'Reduced-precision matmuls'",
     )
     from services.security.cli import add_server_security_arguments
+    from services.security.connections import add_connection_arguments
 
     add_server_security_arguments(p)
+    add_connection_arguments(p)
 
 
 def start_server(args: argparse.Namespace):  # -> services.learner.server.LearnerServer
     from services.learner.server import serve
     from services.security.cli import server_security
+    from services.security.connections import connection_limits_from_args
 
     interceptors, credentials = server_security(args)  # refuses an open non-loopback bind
     return serve(
@@ -99,6 +102,7 @@ def start_server(args: argparse.Namespace):  # -> services.learner.server.Learne
         matmul_precision=args.matmul_precision,
         run_processes=not args.run_threads,
         final_results_wait_s=args.final_results_wait,
+        connection_limits=connection_limits_from_args(args),
     )
 
 

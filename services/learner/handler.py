@@ -142,6 +142,7 @@ class _ActiveRun:
         # report's results, even when its final step's first one already counts as the outcome.
         self.reports_in_flight = 0
         self.settled = False  # the run's events are closed: WatchRun streams end
+        self.ended_at: float | None = None  # monotonic time the run ended (its telemetry closes after)
 
 
 class _RunTelemetry:
@@ -197,6 +198,7 @@ class LearnerHandler:
         telemetry_linger_s: float = 600.0,
         poll_s: float = 0.5,
         final_results_wait_s: float = FINAL_RESULTS_WAIT_S,
+        finished_telemetry_keep: int = 20,
         trainer_factory: Callable[..., Any] | None = None,
         max_streams: int = 24,
         device: str = "cpu",
@@ -223,6 +225,9 @@ class LearnerHandler:
         if not (math.isfinite(final_results_wait_s) and final_results_wait_s >= 0):
             raise ValueError(f"final_results_wait_s: expected a finite number >= 0, got {final_results_wait_s!r}")
         self.final_results_wait_s = final_results_wait_s
+        # Telemetry of ended runs (MCAP file and its flush thread, Prometheus series): that of the
+        # newest finished_telemetry_keep stays open until telemetry_linger_s after its last use.
+        self.finished_telemetry_keep = finished_telemetry_keep
         self._trainer_factory = trainer_factory
         # Each run in its own process (services/learner/run_process.py); a trainer_factory
         # (tests' stand-ins, not picklable) trains in a thread of this process as before.
@@ -449,6 +454,7 @@ class LearnerHandler:
             except StorageError as exc:  # a full disk: one line; the next start marks it INTERRUPTED
                 log.error("run %s: cannot record its end (%s): %s", run_id, state.value, exc)
             finally:
+                active.ended_at = time.monotonic()
                 active.done.set()
                 active.checkpoints.notify()
                 self._settle(active)
@@ -636,16 +642,37 @@ class LearnerHandler:
         return self._open_telemetry(run)
 
     def _close_idle_telemetry(self) -> None:
+        """Every 5 s: close the telemetry (MCAP segment, Prometheus series) of ended runs unused
+        for ``telemetry_linger_s``, and of settled ended runs older than the newest
+        ``finished_telemetry_keep``; forget the in-memory state of a closed, settled run. So
+        the files, threads, series and memory one learner holds stay bounded however many runs
+        it trains (a late result reopens a run's telemetry: a new segment)."""
         while not self._closing.wait(5.0):
             now = time.monotonic()
             with self._lock:
+                ended = sorted(
+                    (
+                        (a.ended_at, run_id)
+                        for run_id, a in self._active.items()
+                        if a.ended_at is not None and a.settled and run_id in self._telemetry
+                    ),
+                    reverse=True,
+                )
+                excess = {run_id for _, run_id in ended[self.finished_telemetry_keep :]}
                 idle = [
                     run_id
                     for run_id, t in self._telemetry.items()
-                    if now - t.last_used > self.telemetry_linger_s
-                    and (run_id not in self._active or self._active[run_id].done.is_set())
+                    if run_id in excess
+                    or (
+                        now - t.last_used > self.telemetry_linger_s
+                        and (run_id not in self._active or self._active[run_id].done.is_set())
+                    )
                 ]
                 closing = [self._telemetry.pop(run_id) for run_id in idle]
+                for run_id in idle:
+                    active = self._active.get(run_id)
+                    if active is not None and active.settled:
+                        del self._active[run_id]  # ended and settled: the registry has the rest
             for t in closing:
                 t.sink.close()
 

@@ -25,6 +25,7 @@ from services.learner.health import LearnerHealth
 from services.learner.reflection import enable_reflection
 from services.learner.servicer import LearnerServicer
 from services.learner.streams import FINAL_RESULTS_WAIT_S
+from services.security.connections import DEFAULT_CONNECTION_LIMITS, ConnectionLimits
 from services.security.limits import StreamLimitInterceptor
 from services.telemetry.prometheus_sink import LearnerMetrics, MetricsServer
 
@@ -103,6 +104,8 @@ def serve(
     matmul_precision: str = "highest",
     run_processes: bool = False,
     final_results_wait_s: float = FINAL_RESULTS_WAIT_S,
+    connection_limits: ConnectionLimits = DEFAULT_CONNECTION_LIMITS,
+    finished_telemetry_keep: int = 20,
 ) -> LearnerServer:
     """Start the learner on ``host:port`` with runs under ``root_dir``; ``metrics_port=None``
     disables the Prometheus endpoint (0 picks a free port). Resumes INTERRUPTED runs.
@@ -114,7 +117,10 @@ def serve(
     ``run_processes``: each run trains in a process of its own, supervised by this one (what
     ``a2pr learner serve`` and ``a2pr up`` do); otherwise in a thread of this process.
     ``final_results_wait_s``: how long after a run ends WatchRun waits for the final results of
-    the evaluator following it (docs/service.md).
+    the evaluator following it (docs/service.md). ``connection_limits``: how long a connection
+    that does nothing is kept (handshake, idle, age, keepalive; ``services.security.connections``).
+    ``finished_telemetry_keep``: how many ended runs keep their telemetry open (MCAP file,
+    Prometheus series; docs/reliability.md, "Series of finished runs").
     """
     import torch
 
@@ -137,12 +143,14 @@ def serve(
         matmul_precision=matmul_precision,
         run_processes=run_processes,
         final_results_wait_s=final_results_wait_s,
+        finished_telemetry_keep=finished_telemetry_keep,
     )
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=max_workers, thread_name_prefix="a2pr-grpc"),
         options=[
             ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
             ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+            *connection_limits.grpc_options(),
         ],
         maximum_concurrent_rpcs=max_workers * 4,
         interceptors=[*interceptors, StreamLimitInterceptor(max_streams, max_public_streams)],

@@ -3,6 +3,11 @@
 ``LearnerMetrics`` owns the metric families; ``PrometheusSink`` is one run's view of them
 (labels ``run``, ``algorithm``, ``task``, plus ``loss`` or ``sigma`` where they apply; never a
 step). ``MetricsServer`` serves ``/metrics`` over HTTP on 127.0.0.1 unless told otherwise.
+
+A run's series are retired (removed from ``/metrics``) by ``PrometheusSink.retire``, which the
+learner calls some time after the run ends (docs/reliability.md, "Series of finished runs"), so
+the number of series stays bounded however many runs one learner trains. A retired sink
+ignores what it is told. The learner-wide series (``a2pr_learner_*``, stream bytes) stay.
 """
 
 from __future__ import annotations
@@ -10,8 +15,10 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Sequence
+from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
+from prometheus_client.metrics import MetricWrapperBase
 
 from services.records import CheckpointInfo, EvalKind, EvalResult, TrainingProgress
 
@@ -119,19 +126,43 @@ class PrometheusSink:
         self._last_step: int | None = None
         self._written_at: dict[int, float] = {}
         self._lock = threading.Lock()
+        # Every series of this run: (family, the values of its labels after RUN_LABELS).
+        self._series: set[tuple[MetricWrapperBase, tuple[str, ...]]] = {
+            (counter, ()) for counter in (metrics.steps, metrics.checkpoints, metrics.skipped)
+        }
+        self.retired = False
+
+    def _child(self, family: MetricWrapperBase, *extra: str) -> Any:
+        """The run's series of ``family`` (with ``extra`` label values), remembered for retire()."""
+        with self._lock:
+            self._series.add((family, extra))
+        return family.labels(*self.labels.values(), *extra)
+
+    def retire(self) -> None:
+        """Remove every series of this run from /metrics; later updates are ignored."""
+        with self._lock:
+            self.retired = True
+            series, self._series = self._series, set()
+        for family, extra in series:
+            try:
+                family.remove(*self.labels.values(), *extra)
+            except KeyError:  # never set
+                pass
 
     def on_metrics(self, progress: TrainingProgress) -> None:
+        if self.retired:
+            return
         with self._lock:
             delta = progress.step - self._last_step if self._last_step is not None else 0
             self._last_step = progress.step
         if delta > 0:
-            self.m.steps.labels(**self.labels).inc(delta)
-        self.m.steps_per_second.labels(**self.labels).set(progress.steps_per_second)
+            self._child(self.m.steps).inc(delta)
+        self._child(self.m.steps_per_second).set(progress.steps_per_second)
         for name, value in progress.metrics.items():
             if is_loss(name):
-                self.m.loss.labels(**self.labels, loss=name).set(value)
+                self._child(self.m.loss, name).set(value)
             else:
-                self.m.train_metric.labels(**self.labels, metric=name).set(value)
+                self._child(self.m.train_metric, name).set(value)
 
     def start_counting_at(self, step: int) -> None:
         """Steps before ``step`` were trained earlier (a resumed run) and are not counted."""
@@ -139,9 +170,11 @@ class PrometheusSink:
             self._last_step = step
 
     def on_checkpoint(self, info: CheckpointInfo) -> None:
+        if self.retired:
+            return
         with self._lock:
             self._written_at[info.step] = info.written_at
-        self.m.checkpoints.labels(**self.labels).inc()
+        self._child(self.m.checkpoints).inc()
 
     def checkpoint_written_at(self, step: int, written_at: float) -> None:
         """Tell the sink when a checkpoint it did not see being written was written."""
@@ -149,36 +182,38 @@ class PrometheusSink:
             self._written_at.setdefault(step, written_at)
 
     def on_eval(self, result: EvalResult) -> None:
-        labels = self.labels
+        if self.retired:
+            return
         if result.kind is EvalKind.RETURNS and result.normalized_score is not None:
-            self.m.normalized_score.labels(**labels).set(result.normalized_score)
+            self._child(self.m.normalized_score).set(result.normalized_score)
         elif result.kind is EvalKind.VALUE:
             if result.q_estimate_mean is not None:
-                self.m.q_estimate.labels(**labels).set(result.q_estimate_mean)
+                self._child(self.m.q_estimate).set(result.q_estimate_mean)
             if result.mc_true_mean is not None:
-                self.m.mc_true_value.labels(**labels).set(result.mc_true_mean)
+                self._child(self.m.mc_true_value).set(result.mc_true_mean)
             if result.value_error_mean is not None:
-                self.m.value_error.labels(**labels).set(result.value_error_mean)
+                self._child(self.m.value_error).set(result.value_error_mean)
             absolute = result.extra.get("value_abs_error_mean")
             if absolute is None and result.value_error_mean is not None:
                 absolute = abs(result.value_error_mean)
             if absolute is not None:
-                self.m.abs_value_error.labels(**labels).set(absolute)
+                self._child(self.m.abs_value_error).set(absolute)
         elif result.kind is EvalKind.NOISY and result.normalized_score is not None:
-            self.m.noisy_score.labels(**labels, sigma=f"{result.noise_sigma:g}").set(result.normalized_score)
+            self._child(self.m.noisy_score, f"{result.noise_sigma:g}").set(result.normalized_score)
         if result.kind is not EvalKind.VALUE and result.episodes > 0:
-            self.m.episodes.labels(**labels).inc(result.episodes)
+            self._child(self.m.episodes).inc(result.episodes)
         with self._lock:
             written = self._written_at.get(result.step)
         if written is not None:
-            self.m.latency.labels(**labels).observe(max(0.0, time.time() - written))
+            self._child(self.m.latency).observe(max(0.0, time.time() - written))
 
     def on_skipped(self, steps: Sequence[int]) -> None:
-        if steps:
-            self.m.skipped.labels(**self.labels).inc(len(steps))
+        if steps and not self.retired:
+            self._child(self.m.skipped).inc(len(steps))
 
     def close(self) -> None:
-        self.m.steps_per_second.labels(**self.labels).set(0.0)
+        """The run's telemetry is closed (it ended and lingered, or the learner stops): retired."""
+        self.retire()
 
 
 class MetricsServer:
