@@ -20,8 +20,10 @@ from pathlib import Path
 from typing import Any
 
 from a2pr_core.experiments.suites import (
-    BUDGET_PRIORITY,
+    BUDGET_STAGES,
     SUITES,
+    BudgetStage,
+    BudgetUnit,
     Cell,
     Profile,
     Suite,
@@ -36,7 +38,7 @@ DEFAULT_RATE_FILES: tuple[Path, ...] = (
     REPO / "docs" / "bench" / "shared_2026-12-15_train_threads1.json",
     REPO / "docs" / "bench" / "idle_2026-12-13_eval.json",
 )
-BUDGET_CORE_HOURS = 30.0
+BUDGET_CORE_HOURS = 30.0  # a profile's allowance where it has no stages (BUDGET_STAGES)
 CELL_LIMIT_MINUTES = 90.0
 # Each algorithm's `a2pr bench train` case (the official variant is a2pr's default).
 ALGO_CASES: dict[str, str] = {"a2pr": "a2pr-official", "td3bc": "td3bc", "iql": "iql"}
@@ -133,14 +135,26 @@ def cell_seconds(suite: Suite, cell: Cell, rates: Rates) -> dict[str, float]:
 
 
 def suite_ledger(suite: Suite, profile: Profile, rates: Rates) -> dict[str, Any]:
-    cells = suite.cells(profile)
+    return _ledger(suite.name, suite, suite.cells(profile), rates)
+
+
+def unit_cells(unit: BudgetUnit, profile: Profile) -> list[Cell]:
+    suite = SUITES[unit.suite]
+    return [c for c in suite.cells(profile, unit.tasks) if unit.arms is None or c.arm.label in unit.arms]
+
+
+def unit_ledger(unit: BudgetUnit, profile: Profile, rates: Rates) -> dict[str, Any]:
+    return _ledger(unit.name, SUITES[unit.suite], unit_cells(unit, profile), rates)
+
+
+def _ledger(name: str, suite: Suite, cells: Sequence[Cell], rates: Rates) -> dict[str, Any]:
     per = [cell_seconds(suite, c, rates) for c in cells]
     total = [p["train"] + p["eval"] for p in per]
     return {
-        "suite": suite.name,
+        "suite": name,
         "cells": len(cells),
-        "tasks": list(suite.tasks_for(profile)),
-        "arms": [a.label for a in suite.arms],
+        "tasks": list(dict.fromkeys(c.task for c in cells)),
+        "arms": list(dict.fromkeys(c.arm.label for c in cells)),
         "steps": sorted({c.steps for c in cells}),
         "core_hours": sum(total) / 3600,
         "train_core_hours": sum(p["train"] for p in per) / 3600,
@@ -292,42 +306,72 @@ def format_progress(rows: Sequence[dict[str, Any]], results_root: Path) -> str:
     return "\n".join(lines)
 
 
-def choose_budget_suites(
+def stage_plan(
+    stage: BudgetStage,
     profile: Profile,
     rates: Rates,
-    priority: Sequence[str] = BUDGET_PRIORITY,
-    budget_core_hours: float = BUDGET_CORE_HOURS,
+    core_hours: float | None = None,
     cell_limit_minutes: float = CELL_LIMIT_MINUTES,
-) -> list[str]:
-    """The longest prefix of ``priority`` whose ledger fits: whole suites dropped from the end."""
-    chosen: list[str] = []
+) -> dict[str, Any]:
+    """The ledger of one budget stage: the longest prefix of its units that fits its allowance
+    (``core_hours``, default the stage's) with no cell over the limit, and the units dropped
+    after it, each priced as if it ran."""
+    limit = stage.core_hours if core_hours is None else core_hours
+    rows = [unit_ledger(u, profile, rates) for u in stage.units]
+    chosen: list[dict[str, Any]] = []
     total = 0.0
-    for name in priority:
-        row = suite_ledger(SUITES[name], profile, rates)
-        if total + row["core_hours"] > budget_core_hours or row["longest_cell_minutes"] > cell_limit_minutes:
+    for row in rows:
+        if total + row["core_hours"] > limit or row["longest_cell_minutes"] > cell_limit_minutes:
             break
-        chosen.append(name)
+        chosen.append(row)
         total += row["core_hours"]
-    return chosen
+    return {
+        "profile": profile.name,
+        "stage": stage.name,
+        "suites": chosen,
+        "dropped": rows[len(chosen) :],
+        "unpriced": [],
+        "core_hours": total,
+        "longest_cell_minutes": max((r["longest_cell_minutes"] for r in chosen), default=0.0),
+        "budget_core_hours": limit,
+        "cell_limit_minutes": cell_limit_minutes,
+        "fits": total <= limit,
+        "rates": {
+            "train_steps_per_s": rates.train_steps_per_s,
+            "env_steps_per_s": rates.env_steps_per_s,
+            "sources": list(rates.sources),
+        },
+    }
+
+
+def chosen_units(profile: Profile, rates: Rates) -> list[BudgetUnit]:
+    """Every stage's units that fit, in stage order: what the budget profile runs."""
+    out = []
+    for stage in BUDGET_STAGES:
+        n = len(stage_plan(stage, profile, rates)["suites"])
+        out += stage.units[:n]
+    return out
 
 
 def format_plan(p: dict[str, Any], dropped: Sequence[dict[str, Any]] = ()) -> str:
+    head = f"stage {p['stage']!r} of " if p.get("stage") else ""
     lines = [
-        f"profile {p['profile']}: estimated core-hours per suite (one cell = one process, one thread)",
-        f"{'suite':12s} {'cells':>5s} {'steps':>9s} {'train h':>8s} {'eval h':>7s} {'core-h':>7s} "
+        f"{head}profile {p['profile']}: estimated core-hours per suite (one cell = one process, one thread)",
+        f"{'suite':24s} {'cells':>5s} {'steps':>9s} {'train h':>8s} {'eval h':>7s} {'core-h':>7s} "
         f"{'longest cell':>13s}",
     ]
     for r in p["suites"]:
         lines.append(
-            f"{r['suite']:12s} {r['cells']:5d} {','.join(map(str, r['steps'])):>9s} {r['train_core_hours']:8.2f} "
+            f"{r['suite']:24s} {r['cells']:5d} {','.join(map(str, r['steps'])):>9s} {r['train_core_hours']:8.2f} "
             f"{r['eval_core_hours']:7.2f} {r['core_hours']:7.2f} {r['longest_cell_minutes']:9.1f} min"
         )
     lines.append(
-        f"{'total':12s} {sum(r['cells'] for r in p['suites']):5d} {'':9s} {'':8s} {'':7s} {p['core_hours']:7.2f} "
+        f"{'total':24s} {sum(r['cells'] for r in p['suites']):5d} {'':9s} {'':8s} {'':7s} {p['core_hours']:7.2f} "
         f"{p['longest_cell_minutes']:9.1f} min"
     )
+    whose = "the stage's" if p.get("stage") else "the budget profile's"
     lines.append(
-        f"limits (the budget profile's): {p['budget_core_hours']:g} core-hours, "
+        f"limits ({whose}): {p['budget_core_hours']:g} core-hours, "
         f"{p['cell_limit_minutes']:g} min per cell: " + ("fits" if p["fits"] else "DOES NOT FIT")
     )
     for r in p.get("unpriced", []):

@@ -296,7 +296,7 @@ def maze_dataset_start(ds: Dataset) -> tuple[float, float]:
     """The start of the layout a maze dataset was collected on (older files: the default's)."""
     from a2pr_core.envs.maze import DEFAULT_START
 
-    x, y = ds.metadata.get("maze", {}).get("start", DEFAULT_START)
+    x, y = getattr(ds, "metadata", {}).get("maze", {}).get("start", DEFAULT_START)
     return (float(x), float(y))
 
 
@@ -805,8 +805,9 @@ def _partial_verdict(suite: Suite, profile: Profile, results: list[dict[str, Any
     is in (a task's mean over one seed of three can still move); else it is not decided yet."""
     if verdict not in ("fails", "holds"):
         return verdict
-    planned = Counter(c.task for c in suite.cells(profile))
-    have = Counter(r["task"] for r in results)
+    compared = suite.claim_arms
+    planned = Counter(c.task for c in suite.cells(profile) if compared is None or c.arm.label in compared)
+    have = Counter(r["task"] for r in results if compared is None or r["arm"] in compared)
     complete = [t for t in planned if have[t] >= planned[t]]
     if not complete:
         return "not decided yet"

@@ -43,12 +43,12 @@ PROFILES: dict[str, Profile] = {
         eval_episodes=10,
         mc_states=10,
     ),
-    # What this machine kind (2 cores) finishes in <= 30 core-hours, each cell one run of
-    # <= ~90 minutes: 100k steps (10% of the paper's), 3 seeds, the factory's full-size
-    # datasets, the paper's evaluation protocol. The suites are the longest prefix of
-    # BUDGET_PRIORITY that fits; `a2pr suite plan --profile budget` computes the ledger from
-    # measured rates, and tests/core/experiments/test_budget.py checks that this tuple is the
-    # prefix the ledger chooses (docs/results.md).
+    # What this machine kind (2 cores) finishes in a few tens of core-hours, each cell one
+    # run: 100k steps (10% of the paper's), 3 seeds, the factory's full-size datasets, the
+    # paper's evaluation protocol. Its cells are the parts of BUDGET_STAGES that fit each
+    # stage's allowance; `a2pr suite plan --profile budget` computes the ledger from measured
+    # rates, and tests/core/experiments/test_budget.py checks that these suites and their budget
+    # tasks are what the ledger chooses (docs/results.md).
     "budget": Profile(
         "budget",
         steps=100_000,
@@ -57,16 +57,76 @@ PROFILES: dict[str, Profile] = {
         eval_every=5_000,
         eval_episodes=10,
         mc_states=10,
-        suites=("maze", "mixed"),
+        suites=("maze", "mixed", "locomotion"),
     ),
 }
 
-# The issue's priority order for the budget profile: suites are dropped from the end, never
-# steps or seeds.
-BUDGET_PRIORITY: tuple[str, ...] = ("maze", "mixed", "locomotion", "ablation", "threshold")
-# The locomotion suite's dataset kinds in the order the budget's second stage takes them,
-# dropped whole from the end when they do not fit.
-LOCOMOTION_PRIORITY: tuple[str, ...] = ("medium-replay", "medium", "random", "medium-expert")
+
+@dataclass(frozen=True)
+class BudgetUnit:
+    """A part of a suite the budget prices and takes or drops whole: the suite's cells on
+    ``tasks`` (None: the suite's tasks in the budget profile) for the arms ``arms`` (None: all)."""
+
+    suite: str
+    tasks: tuple[str, ...] | None = None
+    arms: tuple[str, ...] | None = None
+    label: str = ""
+
+    @property
+    def name(self) -> str:
+        return self.label or self.suite
+
+
+@dataclass(frozen=True)
+class BudgetStage:
+    """One allowance of the budget profile: ``units`` in priority order, of which the longest
+    prefix that fits ``core_hours`` (and the per-cell limit) is run; the rest are dropped whole,
+    never their steps or seeds."""
+
+    name: str
+    core_hours: float
+    units: tuple[BudgetUnit, ...]
+
+
+def _kind(kind: str) -> tuple[str, ...]:
+    return tuple(f"{e}-{kind}" for e in _ENVS)
+
+
+_ENVS = ("hopper", "halfcheetah", "walker2d")
+# The maze's dataset variants (a2pr_core/data/factory/maze_data.py MAZE_VARIANTS), as tasks:
+# three behaviour spreads on the default layout, then the maze-behind layout.
+MAZE_BUDGET_TASKS = ("maze-tight", "maze", "maze-wide", "maze-behind")
+BUDGET_STAGES: tuple[BudgetStage, ...] = (
+    # The side studies first (30 core-hours): the maze's three spreads and the mixed data,
+    # with the IQL of the time (arm iql-deterministic); locomotion, ablation and threshold did
+    # not fit after them.
+    BudgetStage(
+        "side studies",
+        30.0,
+        (
+            BudgetUnit("maze", MAZE_BUDGET_TASKS[:3], label="maze (3 spreads)"),
+            BudgetUnit("mixed", arms=("a2pr", "td3bc", "iql-deterministic"), label="mixed"),
+            BudgetUnit("locomotion", _kind("medium-replay") + _kind("random"), ("a2pr", "td3bc"), "locomotion"),
+            BudgetUnit("ablation"),
+            BudgetUnit("threshold"),
+        ),
+    ),
+    # The mixed suite's IQL arm again, as IQL's authors compute it (9 cells).
+    BudgetStage("authors' IQL", 3.0, (BudgetUnit("mixed", arms=("iql",), label="mixed iql"),)),
+    # The paper's headline (45 core-hours): the maze that can decide its claim, then the
+    # locomotion table by dataset kind in this order.
+    BudgetStage(
+        "main table",
+        45.0,
+        (
+            BudgetUnit("maze", ("maze-behind",), label="maze-behind"),
+            *(
+                BudgetUnit("locomotion", _kind(k), label=f"locomotion {k}")
+                for k in ("medium-replay", "medium", "random", "medium-expert")
+            ),
+        ),
+    ),
+)
 
 
 @dataclass(frozen=True)
@@ -92,17 +152,20 @@ class Suite:
     extra: dict[str, Any] = field(default_factory=dict)
     profile_tasks: tuple[tuple[str, tuple[str, ...]], ...] = ()
     """(profile name, tasks) pairs: that profile runs these tasks instead of ``tasks``."""
+    claim_arms: tuple[str, ...] | None = None
+    """The arms the claim compares (None: every arm); the others are reported beside them."""
 
     def tasks_for(self, profile: Profile) -> tuple[str, ...]:
         return dict(self.profile_tasks).get(profile.name, self.tasks)
 
-    def cells(self, profile: Profile) -> list[Cell]:
+    def cells(self, profile: Profile, tasks: tuple[str, ...] | None = None) -> list[Cell]:
+        """The cells of ``profile`` (on ``tasks`` instead of the profile's, when given)."""
         steps = profile.steps
         if profile.name == "quick":
             steps = max(1000, int(steps * self.quick_steps_factor))
         return [
             Cell(self.name, arm, task, seed, steps, profile, self.noise_sigmas)
-            for task in self.tasks_for(profile)
+            for task in (self.tasks_for(profile) if tasks is None else tasks)
             for arm in self.arms
             for seed in profile.seeds
         ]
@@ -160,9 +223,6 @@ IQL_DETERMINISTIC = Arm(
         ("normalize_states", True),
     ),
 )
-_ENVS = ("hopper", "halfcheetah", "walker2d")
-# The maze's dataset variants (a2pr_core/data/factory/maze_data.py MAZE_VARIANTS), as tasks.
-MAZE_BUDGET_TASKS = ("maze-tight", "maze", "maze-wide", "maze-behind")
 
 SUITES: dict[str, Suite] = {
     s.name: s
@@ -187,6 +247,8 @@ SUITES: dict[str, Suite] = {
             (A2PR, TD3BC, IQL, IQL_DETERMINISTIC),
             tuple(f"{e}-mixed" for e in _ENVS),
             quick_steps_factor=0.5,
+            # Against the authors' IQL; the earlier IQL's cells stay beside it.
+            claim_arms=("a2pr", "td3bc", "iql"),
         ),
         Suite(
             "locomotion",
@@ -198,8 +260,8 @@ SUITES: dict[str, Suite] = {
             quick_steps_factor=0.2,
             # The paper's noisy-state test (N(0, 1) on every observation) at every evaluation.
             noise_sigmas=(1.0,),
-            # Kind-major, in LOCOMOTION_PRIORITY's order: the kinds the budget's second stage fits.
-            profile_tasks=(("budget", tuple(f"{e}-{k}" for k in ("medium-replay", "medium") for e in _ENVS)),),
+            # The kinds the budget's "main table" stage fits (BUDGET_STAGES).
+            profile_tasks=(("budget", _kind("medium-replay") + _kind("medium")),),
         ),
         Suite(
             "ablation",

@@ -38,7 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     plan.add_argument(
         "--all",
         action="store_true",
-        help="also price the suites the profile leaves out (budget: the whole priority order)",
+        help="also price what the profile leaves out (budget: each stage's units that did not fit)",
     )
     plan.add_argument(
         "--results",
@@ -162,23 +162,28 @@ def cmd_plan(args: argparse.Namespace) -> int:
     import json
 
     from a2pr_core.experiments import budget
-    from a2pr_core.experiments.suites import BUDGET_PRIORITY, SUITES, get_profile, profile_suites
+    from a2pr_core.experiments.suites import BUDGET_STAGES, SUITES, get_profile, profile_suites
 
     try:
         profile = get_profile(args.profile)
         rates = budget.load_rates(args.rates or budget.DEFAULT_RATE_FILES)
         names = profile_suites(profile)
-        ledger = budget.plan(profile, rates, names)
-        order = BUDGET_PRIORITY if profile.name == "budget" else tuple(SUITES)
-        dropped = [budget.suite_ledger(SUITES[n], profile, rates) for n in order if n not in names] if args.all else []
-        done = budget.progress(profile, rates, args.results, [r["suite"] for r in ledger["suites"]], args.root)
+        if profile.name == "budget":  # one ledger per stage, each against its own allowance
+            ledgers = [budget.stage_plan(stage, profile, rates) for stage in BUDGET_STAGES]
+        else:
+            ledger = budget.plan(profile, rates, names)
+            left_out = [s for n, s in SUITES.items() if n not in names] if args.all else []
+            ledger["dropped"] = [budget.suite_ledger(s, profile, rates) for s in left_out]
+            ledgers = [ledger]
+        done = budget.progress(profile, rates, args.results, names, args.root)
     except ValueError as exc:
         print(f"a2pr suite plan: {exc}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps({**ledger, "dropped": dropped, "progress": done}, indent=2))
+        print(json.dumps({"ledgers": ledgers, "progress": done}, indent=2))
     else:
-        print(budget.format_plan(ledger, dropped))
+        for ledger in ledgers:
+            print(budget.format_plan(ledger, ledger["dropped"] if args.all else ()))
         print(budget.format_progress(done, args.results))
     return 0
 

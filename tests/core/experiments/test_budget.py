@@ -25,7 +25,7 @@ from a2pr_core.experiments.runner import (
     trajectory_steps,
 )
 from a2pr_core.experiments.suites import (
-    BUDGET_PRIORITY,
+    BUDGET_STAGES,
     PROFILES,
     SUITES,
     get_suite,
@@ -51,16 +51,28 @@ def _rates(tmp_path: Path, a2pr: float, td3bc: float, iql: float, env: float, na
     return [train, ev]
 
 
-def test_budget_profile_is_the_prefix_of_the_priority_order_that_fits():
-    """With the committed measurements: maze and mixed fit 30 core-hours, adding locomotion
-    would not; every cell is one run under 90 minutes with >= 100k steps and 3 seeds."""
+def test_budget_profile_is_what_each_stage_fits():
+    """With the committed measurements, per stage: the longest prefix of its units that fits its
+    allowance, the next unit would not fit; the profile's suites and budget tasks are exactly
+    the chosen units' cells (no cell outside a chosen unit, none in two); every cell one run
+    under 90 minutes with >= 100k steps and 3 seeds."""
     profile = PROFILES["budget"]
     rates = budget.load_rates()
-    assert list(profile.suites) == budget.choose_budget_suites(profile, rates) == list(BUDGET_PRIORITY[:2])
-    ledger = budget.plan(profile, rates)
-    assert ledger["fits"] and ledger["core_hours"] <= 30 and ledger["longest_cell_minutes"] <= 90
-    nxt = budget.suite_ledger(SUITES[BUDGET_PRIORITY[2]], profile, rates)
-    assert ledger["core_hours"] + nxt["core_hours"] > 30
+    chosen = {s.name: [r["suite"] for r in budget.stage_plan(s, profile, rates)["suites"]] for s in BUDGET_STAGES}
+    assert chosen == {
+        "side studies": ["maze (3 spreads)", "mixed"],
+        "authors' IQL": ["mixed iql"],
+        "main table": ["maze-behind", "locomotion medium-replay", "locomotion medium"],
+    }
+    for stage in BUDGET_STAGES:
+        ledger = budget.stage_plan(stage, profile, rates)
+        assert ledger["fits"] and ledger["core_hours"] <= stage.core_hours and ledger["longest_cell_minutes"] <= 90
+        if ledger["dropped"]:
+            assert ledger["core_hours"] + ledger["dropped"][0]["core_hours"] > stage.core_hours
+    keys = [(c.suite, c.key) for u in budget.chosen_units(profile, rates) for c in budget.unit_cells(u, profile)]
+    assert len(keys) == len(set(keys))
+    profile_keys = {(c.suite, c.key) for name in profile_suites(profile) for c in SUITES[name].cells(profile)}
+    assert set(keys) == profile_keys
     for name in profile_suites(profile):
         cells = SUITES[name].cells(profile)
         assert all(c.steps >= 100_000 for c in cells) and {c.seed for c in cells} == {0, 1, 2}
@@ -85,11 +97,15 @@ def test_ledger_by_hand(tmp_path):
     assert got["train"] == pytest.approx(100_000 / 40.0)
     assert got["eval"] == pytest.approx(20 * (10 + 10) * 1000 / 10_000.0)
     row = budget.suite_ledger(suite, profile, rates)
-    per_env = (100_000 / 40 + 100_000 / 500 + 100_000 / 250 + 3 * 20 * 20 * 1000 / 10_000) * 3  # 3 seeds
+    # a2pr, td3bc, iql and iql-deterministic, 3 environments, 3 seeds
+    per_env = (100_000 / 40 + 100_000 / 500 + 2 * 100_000 / 250 + 4 * 20 * 20 * 1000 / 10_000) * 3
     assert row["core_hours"] == pytest.approx(3 * per_env / 3600)
-    # A tighter budget drops whole suites from the end of the priority order.
-    assert budget.choose_budget_suites(profile, rates, budget_core_hours=row["core_hours"] + 0.01)[:1] == ["maze"]
-    assert budget.choose_budget_suites(profile, rates, budget_core_hours=0.01) == []
+    # A tighter allowance drops whole units from the end of the stage's order.
+    stage = BUDGET_STAGES[0]
+    first = budget.unit_ledger(stage.units[0], profile, rates)["core_hours"]
+    tight = budget.stage_plan(stage, profile, rates, core_hours=first + 0.01)
+    assert [r["suite"] for r in tight["suites"]] == ["maze (3 spreads)"] and tight["dropped"][0]["suite"] == "mixed"
+    assert budget.stage_plan(stage, profile, rates, core_hours=0.01)["suites"] == []
 
 
 def test_rates_errors_name_the_file(tmp_path):
@@ -111,13 +127,17 @@ def test_plan_cli_prints_the_computed_ledger(tmp_path, capsys):
     args = ["suite", "plan", "--profile", "budget"] + [x for f in files for x in ("--rates", str(f))]
     assert main(args + ["--json", "--all"]) == 0
     out = json.loads(capsys.readouterr().out)
-    expected = budget.plan(PROFILES["budget"], budget.load_rates(files))
-    assert out["core_hours"] == pytest.approx(expected["core_hours"])
-    assert [r["suite"] for r in out["suites"]] == ["maze", "mixed"]
-    assert [r["suite"] for r in out["dropped"]] == ["locomotion", "ablation", "threshold"]
+    expected = [budget.stage_plan(s, PROFILES["budget"], budget.load_rates(files)) for s in BUDGET_STAGES]
+    assert [x["stage"] for x in out["ledgers"]] == [s.name for s in BUDGET_STAGES]
+    for got, want in zip(out["ledgers"], expected):
+        assert got["core_hours"] == pytest.approx(want["core_hours"])
+        assert [r["suite"] for r in got["suites"]] == [r["suite"] for r in want["suites"]]
+    assert [r["suite"] for r in out["ledgers"][0]["dropped"]] == ["locomotion", "ablation", "threshold"]
     assert main(args) == 0
     text = capsys.readouterr().out
-    assert f"{expected['core_hours']:7.2f}" in text and "maze" in text and "a2pr-official 25.0 steps/s" in text
+    assert (
+        f"{expected[2]['core_hours']:7.2f}" in text and "maze-behind" in text and "a2pr-official 25.0 steps/s" in text
+    )
 
 
 def test_helpers():
@@ -209,14 +229,14 @@ def test_budget_style_cell_end_to_end_and_a_report_from_a_clone(tmp_path, monkey
         == 0
     )
     text = out_md.read_text()
-    assert "| [`maze`]" in text and "1/18" in text and "| [`mixed`]" in text and "0/27" in text
+    assert "| [`maze`]" in text and "1/24" in text and "| [`mixed`]" in text and "0/36" in text
     assert f"`{res['commit']}`" in text and "Compute: " in text
     assert "| maze-tight | td3bc | 2 |" in text
     fig = clone / "docs" / "results" / "maze_trajectories_maze-tight.png"
     assert fig.stat().st_size > 1000 and "docs/results/maze_trajectories_maze-tight.png" in text
     (row,) = [x for x in text.splitlines() if x.startswith("| td3bc | maze-tight | 0 |")]  # the ledger's
     assert row.endswith(f"| {res['core_hours']:.2f} | {res['cpu_hours']:.2f} |")
-    # `a2pr suite plan` counts it: 1 of maze's 18 cells, its recorded hours, the estimate for the other 17.
+    # `a2pr suite plan` counts it: 1 of maze's 24 cells, its recorded hours, the estimate for the other 23.
     capsys.readouterr()
     plan = ["suite", "plan", "--profile", "budget", "--results", str(clone / "results"), "--json"]
     assert main([*plan, "--root", str(tmp_path / "no-work")]) == 0
@@ -224,7 +244,7 @@ def test_budget_style_cell_end_to_end_and_a_report_from_a_clone(tmp_path, monkey
     rates = budget.load_rates()
     others = [c for c in suite.cells(PROFILES["budget"]) if (c.arm.label, c.task, c.seed) != ("td3bc", "maze-tight", 0)]
     left = sum(sum(budget.cell_seconds(suite, c, rates).values()) for c in others) / 3600
-    assert (got["maze"]["done"], got["maze"]["cells"], got["mixed"]["done"]) == (1, 18, 0)
+    assert (got["maze"]["done"], got["maze"]["cells"], got["mixed"]["done"]) == (1, 24, 0)
     assert got["maze"]["spent_core_hours"] == pytest.approx(res["core_hours"])
     assert got["maze"]["spent_cpu_hours"] == pytest.approx(res["cpu_hours"])
     assert got["maze"]["left_core_hours"] == pytest.approx(left)
@@ -257,14 +277,14 @@ def test_budget_style_cell_end_to_end_and_a_report_from_a_clone(tmp_path, monkey
         assert main(["suite", "plan", "--results", str(clone / "results"), "--root", str(tmp_path / "work")]) == 0
         assert "logged step 62000 at 10.0 steps/s: ~63 min of training left" in capsys.readouterr().out
     assert main(["suite", "plan", "--results", str(clone / "results")]) == 0
-    assert "maze           1/18" in capsys.readouterr().out
+    assert "maze           1/24" in capsys.readouterr().out
     # The cell counts as finished from the clone's results tree: nothing reruns.
     again = run_suite(suite, profile, tmp_path / "work2", cells=[cell], results_root=clone / "results")
     assert again == [res] and not (tmp_path / "work2").exists()
 
 
 def test_every_suite_command_in_the_docs_parses():
-    """docs/results.md's and README's `a2pr suite ...` commands are real."""
+    """docs/results.md's, docs/training.md's and README's `a2pr suite ...` commands are real."""
     import re
     import shlex
 
@@ -272,7 +292,7 @@ def test_every_suite_command_in_the_docs_parses():
 
     repo = Path(__file__).resolve().parents[3]
     commands = []
-    for doc in (repo / "docs" / "results.md", repo / "README.md"):
+    for doc in (repo / "docs" / "results.md", repo / "docs" / "training.md", repo / "README.md"):
         for block in re.findall(r"```bash\n(.*?)```", doc.read_text(), re.DOTALL):
             for line in block.splitlines():
                 for part in line.split("  #", 1)[0].split("&&"):
@@ -320,8 +340,10 @@ def test_the_docs_show_the_ledger_the_committed_measurements_give():
     repo = Path(__file__).resolve().parents[3]
     profile = PROFILES["budget"]
     rates = budget.load_rates()
-    dropped = [budget.suite_ledger(SUITES[n], profile, rates) for n in BUDGET_PRIORITY if n not in profile.suites]
-    assert budget.format_plan(budget.plan(profile, rates), dropped) in (repo / "docs" / "results.md").read_text()
+    text = (repo / "docs" / "results.md").read_text()
+    for stage in BUDGET_STAGES:
+        ledger = budget.stage_plan(stage, profile, rates)
+        assert budget.format_plan(ledger, ledger["dropped"]) in text, stage.name
 
 
 def test_git_commit_cli_commits_the_profile_folder(tmp_path, monkeypatch):
