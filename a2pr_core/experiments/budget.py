@@ -346,7 +346,7 @@ def stage_plan(
 
 def chosen_units(profile: Profile, rates: Rates) -> list[BudgetUnit]:
     """Every stage's units that fit, in stage order: what the budget profile runs."""
-    out = []
+    out: list[BudgetUnit] = []
     for stage in BUDGET_STAGES:
         n = len(stage_plan(stage, profile, rates)["suites"])
         out += stage.units[:n]

@@ -490,12 +490,13 @@ def check_claim(suite: Suite, results: list[dict[str, Any]], planned_tasks: Sequ
             parts.append(f"{t}: A2PR {_shown(a, '.1f')}, TD3+BC {_shown(b, '.1f')}, IQL {_shown(c, '.1f')}")
         return (_said(_all(oks)), "; ".join(parts))
     if suite.name == "locomotion":
-        sel = [t for t in tasks if t.endswith("-random") or t.endswith("-medium-replay")]
-        ok = _all([_at_least(score(t, "a2pr"), score(t, "td3bc")) for t in sel])
+        oks = [_all([_at_least(score(t, "a2pr"), score(t, b)) for b in ("td3bc", "iql")]) for t in tasks]
         return (
-            _said(ok),
+            _said(_all(oks)),
             "; ".join(
-                f"{t}: A2PR {_shown(score(t, 'a2pr'), '.1f')} vs TD3+BC {_shown(score(t, 'td3bc'), '.1f')}" for t in sel
+                f"{t}: A2PR {_shown(score(t, 'a2pr'), '.1f')}, TD3+BC {_shown(score(t, 'td3bc'), '.1f')}, "
+                f"IQL {_shown(score(t, 'iql'), '.1f')} ({_said(ok)})"
+                for t, ok in zip(tasks, oks)
             ),
         )
     if suite.name == "value":
@@ -573,6 +574,121 @@ def check_claim(suite: Suite, results: list[dict[str, Any]], planned_tasks: Sequ
             )
         return ("reported", "; ".join(parts))
     return ("n/a", "; ".join(f"{t}/{a}: {v['mean']:.1f}" for (t, a), v in sorted(table.items())))
+
+
+def _final10_value(rec: dict[str, Any], key: str) -> float:
+    """The mean of ``key`` over the cell's last 10 value evaluations (NaN without any)."""
+    vals = [e["metrics"][key] for e in rec["_evals"] if e["kind"] == "value"][-10:]
+    return float(np.mean(vals)) if vals else math.nan
+
+
+# Claims of the paper read from the locomotion runs, beside the main table's: (name, claim).
+LOCOMOTION_SIDE_CLAIMS: tuple[tuple[str, str], ...] = (
+    (
+        "value estimation",
+        "on halfcheetah-medium, A2PR's mean |Q - MC| <= TD3+BC's and IQL's, and its Monte-Carlo true Q >= theirs",
+    ),
+    (
+        "noisy states",
+        "with N(0, 1) noise on every observation, A2PR's normalized score >= TD3+BC's on each medium, "
+        "medium-replay and medium-expert task",
+    ),
+)
+
+
+def locomotion_side_claims(results: list[dict[str, Any]], planned_tasks: Sequence[str]) -> list[tuple[str, str]]:
+    """The verdict and its numbers for each of ``LOCOMOTION_SIDE_CLAIMS``, from the same cells.
+
+    Value estimation (the paper's figure, on halfcheetah-medium): over each cell's last 10 value
+    evaluations, the mean absolute error of the critic's estimate ``Q(s, pi(s))`` against the
+    Monte-Carlo return of the rollout from ``s`` ("true Q"), and that return, averaged over seeds.
+    Noisy states (the paper's appendix): the final-10 normalized score under sigma = 1, per task.
+    A verdict is "not decided yet" while a compared cell is missing."""
+    out = []
+    vtask = "halfcheetah-medium"
+
+    def per_arm(key: str) -> dict[str, float]:
+        return {
+            arm: float(np.mean([_final10_value(r, key) for r in results if r["arm"] == arm and r["task"] == vtask]))
+            if any(r["arm"] == arm and r["task"] == vtask for r in results)
+            else math.nan
+            for arm in ("a2pr", "td3bc", "iql")
+        }
+
+    if vtask in planned_tasks:
+        err, true_q = per_arm("value_abs_error_mean"), per_arm("mc_true_mean")
+        ok = _all(
+            [_at_least(err[b], err["a2pr"]) for b in ("td3bc", "iql")]
+            + [_at_least(true_q["a2pr"], true_q[b]) for b in ("td3bc", "iql")]
+        )
+        numbers = ", ".join(
+            f"{a}: |Q - MC| {_shown(err[a], '.1f')}, true Q {_shown(true_q[a], '.1f')}"
+            for a in ("a2pr", "td3bc", "iql")
+        )
+    else:
+        ok, numbers = None, f"{vtask} is not among this profile's tasks"
+    out.append((_said(ok), f"{vtask}: {numbers}"))
+    noisy = score_table(results, "noisy", 1.0)
+    sel = [t for t in planned_tasks if t.split("-", 1)[1] in ("medium", "medium-replay", "medium-expert")]
+
+    def nscore(t: str, arm: str) -> float:
+        return noisy.get((t, arm), {}).get("mean", math.nan)
+
+    oks = [_at_least(nscore(t, "a2pr"), nscore(t, "td3bc")) for t in sel]
+    out.append(
+        (
+            _said(_all(oks)) if sel else _said(None),
+            "; ".join(
+                f"{t}: A2PR {_shown(nscore(t, 'a2pr'), '.1f')} vs TD3+BC {_shown(nscore(t, 'td3bc'), '.1f')}"
+                for t in sel
+            )
+            or "no medium, medium-replay or medium-expert task in this profile",
+        )
+    )
+    return out
+
+
+def table2_markdown(results: list[dict[str, Any]], tasks: Sequence[str]) -> list[str]:
+    """The paper's Table 2 layout for ``tasks``: ours (final 10, mean ± standard error over the
+    last 10 evaluations and the seeds) beside the paper's A2PR, TD3+BC and IQL columns."""
+    from a2pr_core.experiments.paper_numbers import A2PR_2024_SE, table2
+
+    table = score_table(results)
+    arms = (("a2pr", "A2PR"), ("td3bc", "TD3+BC"), ("iql", "IQL"))
+
+    def ours(t: str, a: str) -> str:
+        v = table.get((t, a))
+        return f"{v['mean']:.1f} ± {v['se']:.1f} (n={v['seeds']})" if v else "—"
+
+    def theirs(t: str, a: str) -> str:
+        x = table2(t, a)
+        if math.isnan(x):
+            return "—"
+        return f"{x:.2f} ± {A2PR_2024_SE[t]:.2f}" if a == "a2pr" else f"{x:.1f}"
+
+    lines = [
+        "The paper's Table 2 layout, ours beside the paper's (D4RL normalized score). Comparable: the "
+        "scale, the task names and the averaging (final 10 evaluations). Not comparable: the data (a2pr's "
+        "own D4RL-style datasets on Gymnasium's v5 MuJoCo, docs/datasets.md, against D4RL's -v2 files), the "
+        "length (100k steps against 1M) and the seeds (3 against 5); the paper's baseline columns are "
+        "the numbers it quotes from their own papers. What carries over is each row's order, not its values.",
+        "",
+        "| task | "
+        + " | ".join(f"{n} (ours)" for _, n in arms)
+        + " | "
+        + " | ".join(f"{n} (paper)" for _, n in arms)
+        + " |",
+        "|---" * 7 + "|",
+    ]
+    for t in tasks:
+        lines.append(
+            f"| {t} | "
+            + " | ".join(ours(t, a) for a, _ in arms)
+            + " | "
+            + " | ".join(theirs(t, a) for a, _ in arms)
+            + " |"
+        )
+    return lines + [""]
 
 
 def paper_table(results: list[dict[str, Any]]) -> list[str]:
@@ -682,6 +798,16 @@ def suite_markdown(
     if len(results) < planned:  # a verdict on part of the grid is not the claim's
         verdict = f"{_partial_verdict(suite, profile, results, verdict)} (partial: {len(results)}/{planned} cells)"
     lines += [f"**Claim**: {suite.claim}. **Verdict: {verdict}** — {numbers}.", ""]
+    for (name, claim), (side, side_numbers) in zip(LOCOMOTION_SIDE_CLAIMS, side_verdicts(suite, profile, results)):
+        lines += [f"**Claim ({name})**: {claim}. **Verdict: {side}** — {side_numbers}.", ""]
+    if suite.claim_arms is not None:
+        beside = [a for a in suite.arms if a.label not in suite.claim_arms]
+        lines += [
+            "Beside the claim (in the tables, not in the verdict): "
+            + "; ".join(f"`{a.label}`: {a.note}" for a in beside)
+            + ".",
+            "",
+        ]
     table = score_table(results)
     tasks = sorted({t for t, _ in table})
     arms = sorted({a for _, a in table})
@@ -699,13 +825,17 @@ def suite_markdown(
         bests = [f"{table[(t, a)]['best']:.1f}" if (t, a) in table else "—" for a in arms]
         lines.append(f"| {t} | " + " | ".join(cells) + " | " + " | ".join(bests) + " |")
     lines.append("")
-    lines += paper_table(results) or [
-        "No published numbers under these task and arm names: `a2pr_core/experiments/paper_numbers.py` holds "
-        "the tables transcribed so far (TD3+BC's and IQL's D4RL tables; A2PR's are not, see there), and this "
-        f"suite reproduces {suite.reproduces}. What compares with the paper here is the claim's outcome, "
-        "not the values.",
-        "",
-    ]
+    lines += (
+        (table2_markdown(results, suite.tasks_for(profile)) if suite.name == "locomotion" else [])
+        or paper_table(results)
+        or [
+            "No published numbers under these task and arm names: `a2pr_core/experiments/paper_numbers.py` holds "
+            "the tables transcribed so far (the D4RL tables of TD3+BC, IQL and A2PR), and this "
+            f"suite reproduces {suite.reproduces}. What compares with the paper here is the claim's outcome, "
+            "not the values.",
+            "",
+        ]
+    )
     agg = aggregates(results, reps=reps)
     if agg:
         lines += [
@@ -800,6 +930,22 @@ def suite_markdown(
     return "\n".join(lines), verdict
 
 
+def side_verdicts(suite: Suite, profile: Profile, results: list[dict[str, Any]]) -> list[tuple[str, str]]:
+    """The locomotion suite's side claims (``LOCOMOTION_SIDE_CLAIMS``; none for other suites),
+    each read from the tasks whose every planned cell is in: "fails" as soon as one complete
+    task fails it, "holds" only when every task is in; marked partial until then."""
+    if suite.name != "locomotion":
+        return []
+    planned = Counter(c.task for c in suite.cells(profile))
+    have = Counter(r["task"] for r in results)
+    complete = [t for t in planned if have[t] >= planned[t]]
+    tasks = list(planned)
+    got = locomotion_side_claims([r for r in results if r["task"] in complete], tasks)
+    if len(complete) == len(tasks):
+        return got
+    return [(f"{v} (partial: {len(complete)}/{len(tasks)} tasks)", n) for v, n in got]
+
+
 def _partial_verdict(suite: Suite, profile: Profile, results: list[dict[str, Any]], verdict: str) -> str:
     """A claim fails on part of the grid only if it fails on the tasks whose every planned cell
     is in (a task's mean over one seed of three can still move); else it is not decided yet."""
@@ -882,6 +1028,8 @@ def write_report(
             f"| [`{name}`](#{_anchor(suite)}) | {suite.claim} | {verdict} | "
             f"{len(results)}/{len(suite.cells(profile))} | {hours:.2f} | {planned_text} |"
         )
+        for (claim_name, claim), (side, _) in zip(LOCOMOTION_SIDE_CLAIMS, side_verdicts(suite, profile, results)):
+            summary.append(f"| [`{name}`](#{_anchor(suite)}) {claim_name} | {claim} | {side} | (the same cells) | | |")
     summary.append(f"| total | | | | {spent:.2f} | {planned_total:.2f} |")
     if rates is not None:
         summary += [

@@ -136,6 +136,8 @@ class Arm:
     label: str
     algo: str
     overrides: tuple[tuple[str, Any], ...] = ()
+    note: str = ""
+    """Why the arm is there, where the report shows it beside a claim that does not compare it."""
 
 
 @dataclass(frozen=True)
@@ -222,6 +224,9 @@ IQL_DETERMINISTIC = Arm(
         ("reward_scaling", "none"),
         ("normalize_states", True),
     ),
+    "a2pr's IQL before it followed IQL's authors (a deterministic actor, a constant actor learning rate, raw "
+    "rewards, normalized states), the mixed suite's first IQL cells; the claim is checked against `iql`, the "
+    "authors' IQL",
 )
 
 SUITES: dict[str, Suite] = {

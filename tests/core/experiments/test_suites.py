@@ -294,8 +294,8 @@ def test_the_maze_verdict_waits_for_a2pr_only_where_td3bc_holds_its_half(monkeyp
 
 
 def test_published_numbers_stand_beside_ours_under_the_same_names_only():
-    """TD3+BC's own Table 1 gives hopper-medium 59.3 (typed here from the paper, not read from
-    paper_numbers.py); an arm or task the tables lack gets no row."""
+    """TD3+BC's own Table 1 gives hopper-medium 59.3 and A2PR's Table 2 gives it 100.79 (typed
+    here from the papers, not read from paper_numbers.py); a task the tables lack gets no row."""
     lines = report.paper_table(
         [
             _returns_record("td3bc", "hopper-medium", [40.0, 42.0]),
@@ -304,7 +304,8 @@ def test_published_numbers_stand_beside_ours_under_the_same_names_only():
         ]
     )
     rows = [line for line in lines if line.startswith("| hopper") or line.startswith("| maze")]
-    assert len(rows) == 1 and rows[0].startswith("| hopper-medium | td3bc | 41.0 ± 1.0 (n=1) | 59.3 | Fujimoto")
+    assert len(rows) == 2 and rows[0].startswith("| hopper-medium | a2pr | 50.0 ± 0.0 (n=1) | 100.8 | Liu")
+    assert rows[1].startswith("| hopper-medium | td3bc | 41.0 ± 1.0 (n=1) | 59.3 | Fujimoto")
     assert report.paper_table([_returns_record("a2pr", "maze", [1.0])]) == []
 
 
@@ -416,3 +417,68 @@ def test_a_partial_verdict_fails_only_on_tasks_whose_cells_are_all_in(tmp_path):
 
     assert verdict(recs(1)).startswith("not decided yet (partial")
     assert verdict(recs(3)).startswith("fails (partial")
+
+
+def _locomotion_record(arm: str, task: str, seed: int, clean: float, noisy: float, abs_err: float, true_q: float):
+    """A loaded locomotion result: 12 evaluations of each kind, constant values."""
+    rec = _returns_record(arm, task, [clean] * 12, seed)
+    rec["_evals"] += [
+        {"kind": "noisy", "step": i, "noise_sigma": 1.0, "metrics": {"normalized_score": noisy}} for i in range(12)
+    ]
+    rec["_evals"] += [
+        {
+            "kind": "value",
+            "step": i,
+            "noise_sigma": 0.0,
+            "metrics": {
+                "value_abs_error_mean": abs_err,
+                "value_error_mean": abs_err,
+                "mc_true_mean": true_q,
+                "q_estimate_mean": true_q + abs_err,
+            },
+        }
+        for i in range(12)
+    ]
+    return rec
+
+
+def test_locomotion_claims_main_table_value_estimation_and_noisy_states(tmp_path):
+    """The budget's locomotion cells, all in: the main table holds where A2PR >= TD3+BC and IQL
+    on every task; value estimation reads halfcheetah-medium's |Q - MC| and true Q; noisy states
+    every medium* task under sigma 1; the Table 2 layout puts the paper's numbers beside ours.
+    With a task missing, the side claims are partial and fail only on a complete task."""
+    suite, profile = get_suite("locomotion"), PROFILES["budget"]
+    tasks = suite.tasks_for(profile)
+
+    def records(a2pr_clean=50.0, a2pr_noisy=20.0, a2pr_err=5.0, skip=()):
+        out = []
+        for t in tasks:
+            if t in skip:
+                continue
+            for s in range(3):
+                out.append(_locomotion_record("a2pr", t, s, a2pr_clean, a2pr_noisy, a2pr_err, 300.0))
+                out.append(_locomotion_record("td3bc", t, s, 40.0, 10.0, 9.0, 250.0))
+                out.append(_locomotion_record("iql", t, s, 45.0, 12.0, 7.0, 260.0))
+        return [{**r, "steps": profile.steps, "_dir": str(tmp_path)} for r in out]
+
+    text, verdict = report.suite_markdown(suite, profile, records(), tmp_path / "f", "abc", "cmd", reps=20)
+    assert verdict == "holds"
+    assert (
+        "**Claim (value estimation)**" in text
+        and "**Verdict: holds** — halfcheetah-medium: a2pr: |Q - MC| 5.0, true Q 300.0" in text
+    )
+    assert "**Claim (noisy states)**" in text and "hopper-medium-replay: A2PR 20.0 vs TD3+BC 10.0" in text
+    assert (
+        "| hopper-medium-replay | 50.0 ± 0.0 (n=3) | 40.0 ± 0.0 (n=3) | 45.0 ± 0.0 (n=3) | 101.54 ± 0.90 | 60.9 | 94.7 |"
+        in text
+    )
+    side = dict(zip([n for n, _ in report.LOCOMOTION_SIDE_CLAIMS], report.side_verdicts(suite, profile, records())))
+    assert side["value estimation"][0] == side["noisy states"][0] == "holds"
+    # A2PR under IQL on one task: the main table fails; a worse critic fails value estimation.
+    _, verdict = report.suite_markdown(suite, profile, records(a2pr_clean=44.0), tmp_path / "f", "abc", "cmd", reps=20)
+    assert verdict == "fails"
+    side = report.side_verdicts(suite, profile, records(a2pr_err=8.0, a2pr_noisy=5.0))
+    assert [v for v, _ in side] == ["fails", "fails"]
+    # halfcheetah-medium missing: value estimation is not decided; noisy states fails on what is in.
+    partial = report.side_verdicts(suite, profile, records(a2pr_noisy=5.0, skip=("halfcheetah-medium",)))
+    assert partial[0][0] == "not decided yet (partial: 5/6 tasks)" and partial[1][0] == "fails (partial: 5/6 tasks)"
