@@ -143,6 +143,7 @@ class _ActiveRun:
         self.reports_in_flight = 0
         self.settled = False  # the run's events are closed: WatchRun streams end
         self.ended_at: float | None = None  # monotonic time the run ended (its telemetry closes after)
+        self.settle_timer: threading.Timer | None = None  # ends the wait for final results
 
 
 class _RunTelemetry:
@@ -458,10 +459,12 @@ class LearnerHandler:
                 active.done.set()
                 active.checkpoints.notify()
                 self._settle(active)
-                if not active.settled:  # an evaluator follows: wait for its report, a bounded time
-                    timer = threading.Timer(self.final_results_wait_s, self._settle, args=(active, True))
-                    timer.daemon = True
-                    timer.start()
+                with self._lock:  # _settle cancels the timer under the same lock
+                    if not active.settled:  # an evaluator follows: wait for its report, a bounded time
+                        timer = threading.Timer(self.final_results_wait_s, self._settle, args=(active, True))
+                        timer.daemon = True
+                        active.settle_timer = timer  # cancelled when a report settles the run first
+                        timer.start()
                 if self.metrics is not None:
                     self.metrics.active_runs.dec()
                 with self._lock:
@@ -558,6 +561,9 @@ class LearnerHandler:
                 active.waited = True
                 return
             active.settled = True
+            timer, active.settle_timer = active.settle_timer, None
+        if timer is not None:  # its thread would otherwise sleep out final_results_wait_s
+            timer.cancel()
         if active.waited:  # the run's record once more, with its final results
             run = self.registry.get(active.run_id)
             if run is not None:
