@@ -15,7 +15,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 PAGES = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
 # Pages whose history is still being rewritten by their owners (tracked, not yet clean).
-ISSUE_REFERENCES_PENDING = {"docs/reliability.md", "docs/results.md", "docs/algorithm.md"}
+ISSUE_REFERENCES_PENDING = {"docs/reliability.md"}
 
 
 def _name(page: Path) -> str:
