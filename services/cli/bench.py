@@ -2,9 +2,10 @@
 
 Sub-commands: ``train`` (learner steps/s, FLOPs, matmul utilization, batch and dataset size,
 memory, stacked seeds), ``data`` (dataset generation), ``zoo`` (the behavior-policy trainers'
-env steps per CPU second: lean SAC, SB3 SAC, SBX SAC) and ``denormals`` (a trained checkpoint's
-updates with and without flushing denormals). Each sub-command is one ``_add_*``
-function and one handler, so another can be added with a small edit.
+env steps per CPU second: lean SAC, SB3 SAC, SBX SAC), ``denormals`` (a trained checkpoint's
+updates with and without flushing denormals), ``eval``, ``load`` and ``soak`` (one learner
+through hundreds of short runs with faults: growth and invariants). Each sub-command is one
+``_add_*`` function and one handler, so another can be added with a small edit.
 """
 
 from __future__ import annotations
@@ -42,6 +43,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     from services.cli.bench_load import add_load_parser
 
     add_load_parser(sub)
+    from services.cli.bench_soak import add_soak_parser
+
+    add_soak_parser(sub)
     parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
 
 
