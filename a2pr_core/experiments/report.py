@@ -463,7 +463,7 @@ def check_claim(suite: Suite, results: list[dict[str, Any]], planned_tasks: Sequ
     def score(task: str, arm: str) -> float:
         return table.get((task, arm), {}).get("mean", math.nan)
 
-    if suite.name == "maze":
+    if suite.record_trajectories:  # the maze suites
         # Per dataset variant; the claim holds where it holds on every variant.
         parts, oks = [], []
         for t in tasks:

@@ -57,7 +57,7 @@ PROFILES: dict[str, Profile] = {
         eval_every=5_000,
         eval_episodes=10,
         mc_states=10,
-        suites=("maze", "mixed", "locomotion"),
+        suites=("maze", "maze-behind", "mixed", "locomotion"),
     ),
 }
 
@@ -93,9 +93,9 @@ def _kind(kind: str) -> tuple[str, ...]:
 
 
 _ENVS = ("hopper", "halfcheetah", "walker2d")
-# The maze's dataset variants (a2pr_core/data/factory/maze_data.py MAZE_VARIANTS), as tasks:
-# three behaviour spreads on the default layout, then the maze-behind layout.
-MAZE_BUDGET_TASKS = ("maze-tight", "maze", "maze-wide", "maze-behind")
+# The maze's three behaviour spreads on the default layout (a2pr_core/data/factory/maze_data.py
+# MAZE_VARIANTS), as tasks; the maze-behind layout is a suite of its own.
+MAZE_BUDGET_TASKS = ("maze-tight", "maze", "maze-wide")
 BUDGET_STAGES: tuple[BudgetStage, ...] = (
     # The side studies first (30 core-hours): the maze's three spreads and the mixed data,
     # with the IQL of the time (arm iql-deterministic); locomotion, ablation and threshold did
@@ -104,7 +104,7 @@ BUDGET_STAGES: tuple[BudgetStage, ...] = (
         "side studies",
         30.0,
         (
-            BudgetUnit("maze", MAZE_BUDGET_TASKS[:3], label="maze (3 spreads)"),
+            BudgetUnit("maze"),
             BudgetUnit("mixed", arms=("a2pr", "td3bc", "iql-deterministic"), label="mixed"),
             BudgetUnit("locomotion", _kind("medium-replay") + _kind("random"), ("a2pr", "td3bc"), "locomotion"),
             BudgetUnit("ablation"),
@@ -119,7 +119,7 @@ BUDGET_STAGES: tuple[BudgetStage, ...] = (
         "main table",
         45.0,
         (
-            BudgetUnit("maze", ("maze-behind",), label="maze-behind"),
+            BudgetUnit("maze-behind"),
             *(
                 BudgetUnit("locomotion", _kind(k), label=f"locomotion {k}")
                 for k in ("medium-replay", "medium", "random", "medium-expert")
@@ -241,9 +241,20 @@ SUITES: dict[str, Suite] = {
             ("maze",),
             quick_steps_factor=1.0,
             record_trajectories=True,
-            # The three behaviour spreads fixed before any budget run (docs/results.md, "Maze variants"),
-            # then the maze-behind layout, fixed before any run of it ("A maze that can decide its claim").
+            # The three behaviour spreads fixed before any budget run (docs/results.md, "Maze variants").
             profile_tasks=(("budget", MAZE_BUDGET_TASKS),),
+        ),
+        Suite(
+            "maze-behind",
+            "the paper's multiple-target maze trajectory figure, on a layout whose data leads away from the "
+            "reward-4 goal",
+            "A2PR reaches the reward-4 goal in >= 80% of the episodes recorded over the last 10% of training; "
+            "TD3+BC in <= 30%",
+            (A2PR, TD3BC),
+            # Fixed before any run of it (docs/results.md, "A maze that can decide its claim").
+            ("maze-behind",),
+            quick_steps_factor=1.0,
+            record_trajectories=True,
         ),
         Suite(
             "mixed",

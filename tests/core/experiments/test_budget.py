@@ -60,7 +60,7 @@ def test_budget_profile_is_what_each_stage_fits():
     rates = budget.load_rates()
     chosen = {s.name: [r["suite"] for r in budget.stage_plan(s, profile, rates)["suites"]] for s in BUDGET_STAGES}
     assert chosen == {
-        "side studies": ["maze (3 spreads)", "mixed"],
+        "side studies": ["maze", "mixed"],
         "authors' IQL": ["mixed iql"],
         "main table": ["maze-behind", "locomotion medium-replay", "locomotion medium"],
     }
@@ -76,7 +76,8 @@ def test_budget_profile_is_what_each_stage_fits():
     for name in profile_suites(profile):
         cells = SUITES[name].cells(profile)
         assert all(c.steps >= 100_000 for c in cells) and {c.seed for c in cells} == {0, 1, 2}
-    assert {c.task for c in SUITES["maze"].cells(profile)} == {"maze-tight", "maze", "maze-wide", "maze-behind"}
+    assert {c.task for c in SUITES["maze"].cells(profile)} == {"maze-tight", "maze", "maze-wide"}
+    assert {c.task for c in SUITES["maze-behind"].cells(profile)} == {"maze-behind"}
     assert {c.task for c in SUITES["locomotion"].cells(profile)} == {
         f"{e}-{k}" for e in ("hopper", "halfcheetah", "walker2d") for k in ("medium-replay", "medium")
     }
@@ -104,7 +105,7 @@ def test_ledger_by_hand(tmp_path):
     stage = BUDGET_STAGES[0]
     first = budget.unit_ledger(stage.units[0], profile, rates)["core_hours"]
     tight = budget.stage_plan(stage, profile, rates, core_hours=first + 0.01)
-    assert [r["suite"] for r in tight["suites"]] == ["maze (3 spreads)"] and tight["dropped"][0]["suite"] == "mixed"
+    assert [r["suite"] for r in tight["suites"]] == ["maze"] and tight["dropped"][0]["suite"] == "mixed"
     assert budget.stage_plan(stage, profile, rates, core_hours=0.01)["suites"] == []
 
 
@@ -229,14 +230,14 @@ def test_budget_style_cell_end_to_end_and_a_report_from_a_clone(tmp_path, monkey
         == 0
     )
     text = out_md.read_text()
-    assert "| [`maze`]" in text and "1/24" in text and "| [`mixed`]" in text and "0/36" in text
+    assert "| [`maze`]" in text and "1/18" in text and "| [`mixed`]" in text and "0/36" in text
     assert f"`{res['commit']}`" in text and "Compute: " in text
     assert "| maze-tight | td3bc | 2 |" in text
     fig = clone / "docs" / "results" / "maze_trajectories_maze-tight.png"
     assert fig.stat().st_size > 1000 and "docs/results/maze_trajectories_maze-tight.png" in text
     (row,) = [x for x in text.splitlines() if x.startswith("| td3bc | maze-tight | 0 |")]  # the ledger's
     assert row.endswith(f"| {res['core_hours']:.2f} | {res['cpu_hours']:.2f} |")
-    # `a2pr suite plan` counts it: 1 of maze's 24 cells, its recorded hours, the estimate for the other 23.
+    # `a2pr suite plan` counts it: 1 of maze's 18 cells, its recorded hours, the estimate for the other 17.
     capsys.readouterr()
     plan = ["suite", "plan", "--profile", "budget", "--results", str(clone / "results"), "--json"]
     assert main([*plan, "--root", str(tmp_path / "no-work")]) == 0
@@ -244,7 +245,7 @@ def test_budget_style_cell_end_to_end_and_a_report_from_a_clone(tmp_path, monkey
     rates = budget.load_rates()
     others = [c for c in suite.cells(PROFILES["budget"]) if (c.arm.label, c.task, c.seed) != ("td3bc", "maze-tight", 0)]
     left = sum(sum(budget.cell_seconds(suite, c, rates).values()) for c in others) / 3600
-    assert (got["maze"]["done"], got["maze"]["cells"], got["mixed"]["done"]) == (1, 24, 0)
+    assert (got["maze"]["done"], got["maze"]["cells"], got["mixed"]["done"]) == (1, 18, 0)
     assert got["maze"]["spent_core_hours"] == pytest.approx(res["core_hours"])
     assert got["maze"]["spent_cpu_hours"] == pytest.approx(res["cpu_hours"])
     assert got["maze"]["left_core_hours"] == pytest.approx(left)
@@ -277,7 +278,7 @@ def test_budget_style_cell_end_to_end_and_a_report_from_a_clone(tmp_path, monkey
         assert main(["suite", "plan", "--results", str(clone / "results"), "--root", str(tmp_path / "work")]) == 0
         assert "logged step 62000 at 10.0 steps/s: ~63 min of training left" in capsys.readouterr().out
     assert main(["suite", "plan", "--results", str(clone / "results")]) == 0
-    assert "maze           1/24" in capsys.readouterr().out
+    assert "maze           1/18" in capsys.readouterr().out
     # The cell counts as finished from the clone's results tree: nothing reruns.
     again = run_suite(suite, profile, tmp_path / "work2", cells=[cell], results_root=clone / "results")
     assert again == [res] and not (tmp_path / "work2").exists()

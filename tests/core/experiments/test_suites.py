@@ -468,10 +468,8 @@ def test_locomotion_claims_main_table_value_estimation_and_noisy_states(tmp_path
         and "**Verdict: holds** — halfcheetah-medium: a2pr: |Q - MC| 5.0, true Q 300.0" in text
     )
     assert "**Claim (noisy states)**" in text and "hopper-medium-replay: A2PR 20.0 vs TD3+BC 10.0" in text
-    assert (
-        "| hopper-medium-replay | 50.0 ± 0.0 (n=3) | 40.0 ± 0.0 (n=3) | 45.0 ± 0.0 (n=3) | 101.54 ± 0.90 | 60.9 | 94.7 |"
-        in text
-    )
+    ours = "| hopper-medium-replay | 50.0 ± 0.0 (n=3) | 40.0 ± 0.0 (n=3) | 45.0 ± 0.0 (n=3) |"
+    assert f"{ours} 101.54 ± 0.90 | 60.9 | 94.7 |" in text
     side = dict(zip([n for n, _ in report.LOCOMOTION_SIDE_CLAIMS], report.side_verdicts(suite, profile, records())))
     assert side["value estimation"][0] == side["noisy states"][0] == "holds"
     # A2PR under IQL on one task: the main table fails; a worse critic fails value estimation.
