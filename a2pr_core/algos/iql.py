@@ -61,17 +61,21 @@ class IQL(Algorithm):
         authors = config.variant == "authors"
 
         def build() -> dict[str, torch.nn.Module]:
-            actor: torch.nn.Module = (
-                GaussianActor(obs_dim, act_dim, arch.actor, max_action)
-                if authors
-                else Actor(obs_dim, act_dim, arch.actor, max_action)
-            )
-            critic = TwinQ(obs_dim, act_dim, arch.critic)
-            value = ValueNet(obs_dim, arch.value)
-            if authors:
+            if authors:  # built, then initialized, in this order (the draws of every authors' cell)
+                actor = GaussianActor(obs_dim, act_dim, arch.actor, max_action)
+                critic = TwinQ(obs_dim, act_dim, arch.critic)
+                value = ValueNet(obs_dim, arch.value)
                 for module in (actor, critic, value):
                     orthogonal_init_(module)
-            return {"actor": actor, "critic": critic, "critic_target": copy.deepcopy(critic), "value": value}
+                return {"actor": actor, "critic": critic, "critic_target": copy.deepcopy(critic), "value": value}
+            # The earlier IQL's construction order (critic, actor, value): the same initial weights.
+            twin = TwinQ(obs_dim, act_dim, arch.critic)
+            return {
+                "actor": Actor(obs_dim, act_dim, arch.actor, max_action),
+                "critic": twin,
+                "critic_target": copy.deepcopy(twin),
+                "value": ValueNet(obs_dim, arch.value),
+            }
 
         self._install(
             seeded_init(seed, build),

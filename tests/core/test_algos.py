@@ -237,3 +237,22 @@ def test_same_seed_gives_identical_losses(algo, overrides, steps):
     lc = losses(c) if steps <= 200 else None
     if lc is not None:
         assert not all(torch.equal(x, y) for x, y in zip(la, lc))
+
+
+def test_iql_deterministic_variant_starts_from_the_earlier_iqls_weights():
+    """variant=deterministic builds its networks in the earlier IQL's order (critic, actor, V,
+    torch's default initialization), so runs made with it start from the same weights."""
+    from a2pr_core.algos.base import seeded_init
+    from a2pr_core.nets import ARCHS, Actor, TwinQ, ValueNet
+
+    cfg = resolve_algo_config("iql", "hopper-medium", {"variant": "deterministic"})
+    alg = build_algorithm("iql", cfg, 11, 3, 1.0, "cpu", 7)
+    arch = ARCHS["baseline"]
+
+    def earlier():
+        critic = TwinQ(11, 3, arch.critic)
+        return {"actor": Actor(11, 3, arch.actor, 1.0), "critic": critic, "value": ValueNet(11, arch.value)}
+
+    for name, module in seeded_init(7, earlier).items():
+        for (k, v), (k2, v2) in zip(module.state_dict().items(), alg.networks[name].state_dict().items()):
+            assert k == k2 and torch.equal(v, v2), f"{name}.{k}"
