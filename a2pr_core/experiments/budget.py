@@ -163,6 +163,14 @@ def _ledger(name: str, suite: Suite, cells: Sequence[Cell], rates: Rates) -> dic
     }
 
 
+def _rates_json(rates: Rates) -> dict[str, Any]:
+    return {
+        "train_steps_per_s": rates.train_steps_per_s,
+        "env_steps_per_s": rates.env_steps_per_s,
+        "sources": list(rates.sources),
+    }
+
+
 def plan(profile: Profile, rates: Rates, suites: Sequence[str] | None = None) -> dict[str, Any]:
     """The ledger of ``suites`` (default: the profile's) and whether it fits the budget."""
     names = list(suites) if suites is not None else profile_suites(profile)
@@ -183,11 +191,7 @@ def plan(profile: Profile, rates: Rates, suites: Sequence[str] | None = None) ->
         "budget_core_hours": BUDGET_CORE_HOURS,
         "cell_limit_minutes": CELL_LIMIT_MINUTES,
         "fits": not unpriced and total <= BUDGET_CORE_HOURS and longest <= CELL_LIMIT_MINUTES,
-        "rates": {
-            "train_steps_per_s": rates.train_steps_per_s,
-            "env_steps_per_s": rates.env_steps_per_s,
-            "sources": list(rates.sources),
-        },
+        "rates": _rates_json(rates),
     }
 
 
@@ -336,11 +340,7 @@ def stage_plan(
         "budget_core_hours": limit,
         "cell_limit_minutes": cell_limit_minutes,
         "fits": total <= limit,
-        "rates": {
-            "train_steps_per_s": rates.train_steps_per_s,
-            "env_steps_per_s": rates.env_steps_per_s,
-            "sources": list(rates.sources),
-        },
+        "rates": _rates_json(rates),
     }
 
 
