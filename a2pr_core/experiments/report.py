@@ -648,7 +648,7 @@ def locomotion_side_claims(results: list[dict[str, Any]], planned_tasks: Sequenc
     return out
 
 
-def table2_markdown(results: list[dict[str, Any]], tasks: Sequence[str]) -> list[str]:
+def table2_markdown(results: list[dict[str, Any]], tasks: Sequence[str], profile: Profile) -> list[str]:
     """The paper's Table 2 layout for ``tasks``: ours (final 10, mean ± standard error over the
     last 10 evaluations and the seeds) beside the paper's A2PR, TD3+BC and IQL columns."""
     from a2pr_core.experiments.paper_numbers import A2PR_2024_SE, table2
@@ -670,7 +670,8 @@ def table2_markdown(results: list[dict[str, Any]], tasks: Sequence[str]) -> list
         "The paper's Table 2 layout, ours beside the paper's (D4RL normalized score). Comparable: the "
         "scale, the task names and the averaging (final 10 evaluations). Not comparable: the data (a2pr's "
         "own D4RL-style datasets on Gymnasium's v5 MuJoCo, docs/datasets.md, against D4RL's -v2 files), the "
-        "length (100k steps against 1M) and the seeds (3 against 5); the paper's baseline columns are "
+        f"length ({profile.steps:,} steps against 1,000,000) and the seeds ({len(profile.seeds)} against 5); "
+        "the paper's baseline columns are "
         "the numbers it quotes from their own papers. What carries over is each row's order, not its values.",
         "",
         "| task | "
@@ -826,7 +827,7 @@ def suite_markdown(
         lines.append(f"| {t} | " + " | ".join(cells) + " | " + " | ".join(bests) + " |")
     lines.append("")
     lines += (
-        (table2_markdown(results, suite.tasks_for(profile)) if suite.name == "locomotion" else [])
+        (table2_markdown(results, suite.tasks_for(profile), profile) if suite.name == "locomotion" else [])
         or paper_table(results)
         or [
             "No published numbers under these task and arm names: `a2pr_core/experiments/paper_numbers.py` holds "
