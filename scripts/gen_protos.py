@@ -2,7 +2,7 @@
 
 Usage (from anywhere; paths are relative to the repository root)::
 
-    python scripts/gen_protos.py            # rewrite proto/a2pr/v1/*_pb2*.py and *.pyi
+    python scripts/gen_protos.py            # rewrite proto/a2pr/v1/*_pb2*.py, *.pyi and *_connect.py
     python scripts/gen_protos.py --check    # regenerate into a temporary dir, exit 1 on a diff
 
 protoc runs with ``-I proto``, so the generated modules form the Python package ``a2pr.v1``
@@ -11,6 +11,11 @@ taken by proto-plus, a dependency of Ray's), import each other as
 ``from a2pr.v1 import telemetry_pb2`` and the descriptors carry the file names
 ``a2pr/v1/*.proto``. The code depends on the grpcio-tools version (pinned in
 pyproject.toml); upgrading it means regenerating.
+
+``*_connect.py`` is the Connect protocol's service (``LearnerSync``, ``LearnerWSGIApplication``)
+from connectrpc's plugin, ``protoc-gen-connectrpc`` (installed beside this Python by the dev
+extra), for google.protobuf messages (``protobuf=google``): the browser-callable port of the
+learner (``services/learner/connect.py``).
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parent.parent
 PROTO_ROOT = Path("proto")  # the include root: files are a2pr/v1/*.proto below it
 PROTO_DIR = PROTO_ROOT / "a2pr" / "v1"
-GENERATED_SUFFIXES = ("_pb2.py", "_pb2_grpc.py", "_pb2.pyi")
+GENERATED_SUFFIXES = ("_pb2.py", "_pb2_grpc.py", "_pb2.pyi", "_connect.py")
 
 
 def proto_files() -> list[Path]:
@@ -48,6 +53,11 @@ def generate(out_root: Path) -> None:
 
     out_root.mkdir(parents=True, exist_ok=True)
     include = Path(protoc.__file__).parent / "_proto"  # google/protobuf/*.proto
+    connect_plugin = shutil.which("protoc-gen-connectrpc", path=str(Path(sys.executable).parent)) or shutil.which(
+        "protoc-gen-connectrpc"
+    )
+    if connect_plugin is None:
+        raise RuntimeError("protoc-gen-connectrpc not found: pip install -c constraints.txt -e '.[dev]'")
     args = [
         "grpc_tools.protoc",
         f"-I{PROTO_ROOT}",
@@ -55,6 +65,9 @@ def generate(out_root: Path) -> None:
         f"--python_out={out_root}",
         f"--grpc_python_out={out_root}",
         f"--pyi_out={out_root}",
+        f"--plugin=protoc-gen-connectrpc={connect_plugin}",
+        f"--connectrpc_out={out_root}",
+        "--connectrpc_opt=protobuf=google",
         *[str(p.relative_to(PROTO_ROOT)) for p in proto_files()],
     ]
 

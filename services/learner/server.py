@@ -1,5 +1,5 @@
-"""Assemble and run the learner: gRPC server (Learner, health, reflection v1 and v1alpha), the handler, and
-the Prometheus endpoint.
+"""Assemble and run the learner: gRPC server (Learner, health, reflection v1 and v1alpha), the handler, the
+Prometheus endpoint, and the web port (the Learner API over Connect for browsers, and the console).
 
 ``serve(...)`` returns a started ``LearnerServer``; ``a2pr learner serve`` calls it and waits.
 Binds 127.0.0.1 unless told otherwise. Port 0 picks a free port (``server.port``).
@@ -20,6 +20,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from a2pr.v1 import learner_pb2, learner_pb2_grpc
 from a2pr_core.precision import configure_matmul_precision
+from services.console.server import WebServer
 from services.learner.handler import LearnerHandler
 from services.learner.health import LearnerHealth
 from services.learner.reflection import enable_reflection
@@ -27,6 +28,7 @@ from services.learner.servicer import LearnerServicer
 from services.learner.streams import FINAL_RESULTS_WAIT_S
 from services.security.connections import DEFAULT_CONNECTION_LIMITS, ConnectionLimits
 from services.security.limits import StreamLimitInterceptor
+from services.security.tls import is_loopback
 from services.telemetry.prometheus_sink import LearnerMetrics, MetricsServer
 
 log = logging.getLogger(__name__)
@@ -49,6 +51,12 @@ class LearnerServer:
     metrics_server: MetricsServer | None
     host: str
     port: int
+    web_server: WebServer | None = None
+
+    @property
+    def web_url(self) -> str | None:
+        """The console's address (the Connect API is below it), or None without a web port."""
+        return self.web_server.url if self.web_server is not None else None
 
     @property
     def address(self) -> str:
@@ -66,6 +74,8 @@ class LearnerServer:
         notify.start()
         notify.join(timeout=1.0)
         self.handler.close()  # stops training threads and ends streams first
+        if self.web_server is not None:
+            self.web_server.stop()  # its streams ended with the handler's
         if not self.grpc_server.stop(grace).wait(grace + STOP_WAIT_S):
             # gRPC's serving thread did not finish its calls: say so and go on, rather than
             # hang the process that stops us (its threads are daemons).
@@ -106,6 +116,9 @@ def serve(
     final_results_wait_s: float = FINAL_RESULTS_WAIT_S,
     connection_limits: ConnectionLimits = DEFAULT_CONNECTION_LIMITS,
     finished_telemetry_keep: int = 20,
+    web_port: int | None = None,
+    web_cors_origins: Sequence[str] = (),
+    web_tls: tuple[str, str, str | None] | None = None,
 ) -> LearnerServer:
     """Start the learner on ``host:port`` with runs under ``root_dir``; ``metrics_port=None``
     disables the Prometheus endpoint (0 picks a free port). Resumes INTERRUPTED runs.
@@ -121,6 +134,10 @@ def serve(
     that does nothing is kept (handshake, idle, age, keepalive; ``services.security.connections``).
     ``finished_telemetry_keep``: how many ended runs keep their telemetry open (MCAP file,
     Prometheus series; docs/reliability.md, "Series of finished runs").
+    ``web_port`` (None: none; 0 picks one): the web port on ``host``, serving the Learner API over
+    the Connect protocol through the same interceptors, stream caps and servicer as the gRPC port
+    (``services.learner.connect``) and the console (``services.console``); ``web_tls`` (cert, key,
+    client CA or None) makes it HTTPS; ``web_cors_origins``: other origins whose pages may call it.
     """
     import torch
 
@@ -130,6 +147,7 @@ def serve(
     configure_matmul_precision(matmul_precision)  # process-wide too: every run gets it
     metrics = LearnerMetrics()
     max_streams = max(1, max_workers - 8)  # streams hold a thread each: keep some for unary calls
+    stream_limits = StreamLimitInterceptor(max_streams, max_public_streams)  # one count for both ports
     handler = LearnerHandler(
         Path(root_dir),
         data_dir=Path(data_dir) if data_dir is not None else None,
@@ -153,9 +171,10 @@ def serve(
             *connection_limits.grpc_options(),
         ],
         maximum_concurrent_rpcs=max_workers * 4,
-        interceptors=[*interceptors, StreamLimitInterceptor(max_streams, max_public_streams)],
+        interceptors=[*interceptors, stream_limits],
     )
-    learner_pb2_grpc.add_LearnerServicer_to_server(LearnerServicer(handler), server)
+    servicer = LearnerServicer(handler)
+    learner_pb2_grpc.add_LearnerServicer_to_server(servicer, server)
     health_servicer = LearnerHealth()  # grpc_health's servicer, without its Watch deadlock
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     enable_reflection((SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name), server)
@@ -173,6 +192,24 @@ def serve(
         except OSError:
             handler.close()
             raise
+    web_server = None
+    if web_port is not None:
+        try:
+            web_server = _start_web(
+                handler,
+                servicer,
+                [*interceptors, stream_limits],
+                host,
+                web_port,
+                max_workers,
+                web_cors_origins,
+                web_tls,
+            )
+        except OSError:
+            handler.close()
+            if metrics_server is not None:
+                metrics_server.close()
+            raise
     server.start()
     for name in ("", SERVICE_NAME):
         health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
@@ -183,4 +220,36 @@ def serve(
     log.info("learner listening on %s:%d (root %s)", host, bound, handler.root_dir)
     if metrics_server is not None:
         log.info("learner metrics at %s", metrics_server.url)
-    return LearnerServer(server, handler, health_servicer, metrics_server, host, bound)
+    if web_server is not None:
+        log.info("learner console and Connect API at %s", web_server.url)
+    return LearnerServer(server, handler, health_servicer, metrics_server, host, bound, web_server)
+
+
+def _start_web(
+    handler: LearnerHandler,
+    servicer: LearnerServicer,
+    interceptors: Sequence[grpc.ServerInterceptor],
+    host: str,
+    port: int,
+    threads: int,
+    cors_origins: Sequence[str],
+    tls: tuple[str, str, str | None] | None,
+) -> WebServer:
+    """The web port: the Connect API over the gRPC server's own handlers, and the console."""
+    from services.console.app import ConsoleApp
+    from services.console.schema import run_schema
+    from services.learner.connect import GrpcBridge, connect_application
+
+    bridge = GrpcBridge(servicer, interceptors)
+    app = ConsoleApp(
+        connect_application(bridge, MAX_MESSAGE_BYTES),
+        bridge,
+        handler.root_dir,
+        handler.run_dir,
+        run_schema(),
+        loopback_only=is_loopback(host),
+        cors_origins=cors_origins,
+    )
+    # As many threads as the gRPC server: its streams share the gRPC port's cap (max_streams),
+    # so unary calls keep max_workers - max_streams threads here too.
+    return WebServer(app, host, port, threads, MAX_MESSAGE_BYTES, tls)

@@ -25,3 +25,10 @@ def test_generated_modules_import_by_package_path() -> None:
     assert learner_pb2.DESCRIPTOR.services_by_name["Learner"].full_name == "a2pr.v1.Learner"
     assert telemetry_pb2.EvalResult.DESCRIPTOR.full_name == "a2pr.v1.EvalResult"
     assert hasattr(learner_pb2_grpc, "LearnerStub")
+
+
+def test_the_connect_service_is_generated_for_the_same_messages() -> None:
+    from a2pr.v1 import learner_connect, learner_pb2
+
+    assert learner_connect.Run is learner_pb2.Run  # google.protobuf messages (protobuf=google)
+    assert {"start_training", "watch_run", "list_evaluations"} <= set(dir(learner_connect.LearnerSync))

@@ -1,0 +1,1 @@
+"""The learner's web console: the page, its run schema and the WSGI application of the web port."""
