@@ -47,11 +47,13 @@ services:
       - --insecure  # the container network only: the published port binds ${A2PR_BIND_ADDRESS:-127.0.0.1}; see docs/reliability.md for TLS + tokens
       - --port=50051
       - --metrics-port=9101
+      - --web-port=8051  # the console and the Connect API, for browsers: http://127.0.0.1:8051
       - --root=/data/runs
       - --data-dir=/data/datasets
       - --device=${A2PR_LEARNER_DEVICE:-cpu}
     ports:
       - "${A2PR_BIND_ADDRESS:-127.0.0.1}:${A2PR_LEARNER_PORT:-50051}:50051"
+      - "${A2PR_BIND_ADDRESS:-127.0.0.1}:${A2PR_WEB_PORT:-8051}:8051"
     expose:
       - "9101"
     volumes:

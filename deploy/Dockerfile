@@ -76,8 +76,8 @@ RUN useradd --create-home --uid 1000 a2pr \
 USER a2pr
 WORKDIR /home/a2pr
 VOLUME ["/data/runs", "/data/datasets"]
-# gRPC, learner /metrics, evaluator /metrics, Ray GCS, Ray dashboard, Ray metrics export.
-EXPOSE 50051 9101 9102 6379 8265 8080
+# gRPC, learner /metrics, learner console, evaluator /metrics, Ray GCS, Ray dashboard, Ray metrics export.
+EXPOSE 50051 9101 8051 9102 6379 8265 8080
 ENTRYPOINT ["/opt/a2pr/deploy/entrypoint.sh"]
 CMD ["a2pr", "--help"]
 # The environment last: one big layer, and no step after it (a storage driver without

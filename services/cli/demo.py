@@ -97,9 +97,16 @@ def _goal_phrase(goals: list[int], rewards: tuple[float, ...]) -> str:
 
 
 def finish(
-    client: Any, handler: Any, run_ids: list[str], stop: threading.Event, args: argparse.Namespace, evaluating: bool
+    client: Any,
+    handler: Any,
+    run_ids: list[str],
+    stop: threading.Event,
+    args: argparse.Namespace,
+    evaluating: bool,
+    console_url: str | None = None,
 ) -> Path:
-    """Wait for the runs, then draw the picture and print the verdict line. Returns the PNG's path.
+    """Wait for the runs, then draw the picture, print the console's address beside it (when the
+    learner serves one) and the verdict line. Returns the PNG's path.
 
     ``evaluating``: evaluations are still coming (the evaluator, or the learner itself, is up);
     without them the curves stay empty and the verdict stands on the final rollouts alone."""
@@ -140,6 +147,13 @@ def finish(
         for f in row["run"].mcap_files:
             print(f"MCAP      {root / f}   ({row['label']}, run {row['run'].run_id})")
     print(f"picture   {out}   (paths of each final policy; score and value error against steps)")
+    if console_url:
+        again = (
+            f"a2pr learner serve --root {root} serves it again"
+            if getattr(args, "exit_when_done", False)
+            else "Ctrl-C stops it"
+        )
+        print(f"console   {console_url}#/run/{run_ids[0]}   (the runs' live pages in a browser; {again})")
     verdict = "; ".join(
         f"{row['label']} (step {row['step']}) goes to {_goal_phrase(row['traj']['goals'], rewards)} episodes "
         f"(mean return {sum(row['traj']['returns']) / len(row['traj']['returns']):.2f})"

@@ -15,6 +15,7 @@ from services.learner.streams import FINAL_RESULTS_WAIT_S
 
 DEFAULT_PORT = 50051
 DEFAULT_METRICS_PORT = 9101
+DEFAULT_WEB_PORT = 8051
 
 
 def default_root() -> Path:
@@ -48,6 +49,21 @@ def add_server_arguments(p: argparse.ArgumentParser) -> None:
         type=int,
         default=DEFAULT_METRICS_PORT,
         help=f"Prometheus /metrics port (default: {DEFAULT_METRICS_PORT}; -1 disables)",
+    )
+    p.add_argument(
+        "--web-port",
+        type=int,
+        default=None,
+        help=f"the console and the Learner API over the Connect protocol, for browsers (default: {DEFAULT_WEB_PORT}, "
+        "or a free port when --port is 0; -1 disables); same host, TLS and tokens as the gRPC port",
+    )
+    p.add_argument(
+        "--web-cors-origin",
+        action="append",
+        default=[],
+        metavar="ORIGIN",
+        help="an origin (https://dash.example:3000) whose pages may call the web port's API; repeatable "
+        "(default: none, only the console's own page)",
     )
     p.add_argument("--max-runs", type=int, default=4, help="most runs training at once (default: 4)")
     p.add_argument("--no-resume", action="store_true", help="do not resume runs interrupted by a previous shutdown")
@@ -87,6 +103,7 @@ def start_server(args: argparse.Namespace):  # -> services.learner.server.Learne
     from services.security.connections import connection_limits_from_args
 
     interceptors, credentials = server_security(args)  # refuses an open non-loopback bind
+    tls_cert, tls_key = getattr(args, "tls_cert", None), getattr(args, "tls_key", None)
     return serve(
         port=args.port,
         root_dir=args.root or default_root(),
@@ -103,7 +120,19 @@ def start_server(args: argparse.Namespace):  # -> services.learner.server.Learne
         run_processes=not args.run_threads,
         final_results_wait_s=args.final_results_wait,
         connection_limits=connection_limits_from_args(args),
+        web_port=web_port(args),
+        web_cors_origins=getattr(args, "web_cors_origin", None) or (),
+        web_tls=(tls_cert, tls_key, getattr(args, "tls_client_ca", None)) if tls_cert and tls_key else None,
     )
+
+
+def web_port(args: argparse.Namespace) -> int | None:
+    """The web port to serve: ``--web-port``, else 8051 (a free one when ``--port`` is 0, as tests and
+    several learners on one machine ask); None for -1."""
+    port = getattr(args, "web_port", None)
+    if port is None:
+        return 0 if args.port == 0 else DEFAULT_WEB_PORT
+    return None if port < 0 else port
 
 
 def install_stop_signals(stop: threading.Event) -> Callable[[], None]:
@@ -136,6 +165,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     print(f"learner listening on {server.address}  (root {server.handler.root_dir})", flush=True)
     if server.metrics_url:
         print(f"metrics at {server.metrics_url}", flush=True)
+    if server.web_url:
+        print(f"console at {server.web_url}", flush=True)
     stop = threading.Event()
     restore = install_stop_signals(stop)
     try:

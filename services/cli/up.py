@@ -98,6 +98,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     print(f"learner   {server.address}  (root {server.handler.root_dir})", flush=True)
     if server.metrics_url:
         print(f"metrics   {server.metrics_url}", flush=True)
+    if server.web_url:
+        print(f"console   {server.web_url}", flush=True)
     evaluator = None
     evaluator_urls: list[str] = []
     following = threading.Event()
@@ -161,6 +163,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                         stop,
                         args,
                         evaluating=evaluator is None or evaluator.is_alive(),
+                        console_url=server.web_url,
                     )
         if not args.exit_when_done and not stop.is_set():
             print("up; Ctrl-C to stop", flush=True)

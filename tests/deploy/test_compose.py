@@ -210,16 +210,20 @@ def test_no_secret_in_the_file() -> None:
 
 
 def test_learner_command_ports_and_volumes(services: dict[str, Any]) -> None:
-    from services.cli.learner import DEFAULT_METRICS_PORT, DEFAULT_PORT
+    from services.cli.learner import DEFAULT_METRICS_PORT, DEFAULT_PORT, DEFAULT_WEB_PORT
 
     svc = services["learner"]
     args = parse_a2pr(command_of(svc))
     assert args.command == "learner" and args.learner_command == "serve"
     assert args.host == "0.0.0.0", "in a container the learner must bind every interface"
     assert (args.port, args.metrics_port) == (DEFAULT_PORT, DEFAULT_METRICS_PORT)
-    assert container_ports(svc) == {args.port, args.metrics_port}
+    assert args.web_port == DEFAULT_WEB_PORT
+    assert container_ports(svc) == {args.port, args.metrics_port, args.web_port}
     published = [str(p) for p in svc["ports"]]
-    assert published == [f"127.0.0.1:{args.port}:{args.port}"], "gRPC published (loopback by default)"
+    assert published == [
+        f"127.0.0.1:{args.port}:{args.port}",
+        f"127.0.0.1:{args.web_port}:{args.web_port}",
+    ], "gRPC and the console published (loopback by default)"
     health = svc["healthcheck"]["test"]
     assert f"127.0.0.1:{args.port}" in health
     mounts = {tgt: src for src, tgt, _ in volume_mounts(svc)}

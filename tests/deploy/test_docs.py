@@ -54,7 +54,7 @@ def compose_commands() -> dict[str, dict[str, Any]]:
 
 # Options the guide must give each process as compose does (hosts, paths and sizes may differ).
 SAME = {
-    "learner": ("port", "metrics_port", "host", "insecure"),
+    "learner": ("port", "metrics_port", "web_port", "host", "insecure"),
     "ray-head": (
         "port",
         "ray_client_server_port",

@@ -33,6 +33,7 @@ def test_up_compare_trains_both_and_ends_with_a_picture_and_a_verdict(
     assert re.search(r"submitted \S+-td3bc-maze-\S+ \(td3bc on maze, 60 steps: the comparison\)", out), out
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert f"picture   {png}" in out
+    assert any(line.startswith("console   http://127.0.0.1:") and "#/run/" in line for line in out.splitlines())
     assert len([line for line in out.splitlines() if line.startswith("MCAP") and "TD3+BC" in line]) == 1
     verdict = next(line for line in out.splitlines() if line.startswith("verdict"))
     assert verdict == out.rstrip().splitlines()[-1]  # the last line
