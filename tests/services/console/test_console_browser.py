@@ -174,6 +174,11 @@ def test_a_browser_starts_watches_and_stops_a_run(console: str, page) -> None:
     page.click("#stop")
     page.wait_for_function("() => document.querySelector('#run-state').textContent === 'STOPPED'", timeout=240_000)
     assert page.text_content("#run-error") == ""
+    with page.expect_download(timeout=60_000) as download:  # fetched with the token, saved as a file
+        page.click("text=CSV export")
+    assert download.value.suggested_filename == f"{run_id}.csv"
+    csv = Path(download.value.path()).read_text()
+    assert csv.startswith("topic,log_time_ns,step") and "/eval/returns" in csv, csv[:200]
 
     # The runs table shows it, live.
     page.goto(console + "#/")

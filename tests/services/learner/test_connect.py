@@ -282,3 +282,32 @@ def test_downloads_need_a_token_and_name_only_the_runs_files(env, tmp_path: Path
     assert get(f"runs/{run.run_id}/mcap/7", READ)[0] == 404
     assert get("runs/no-such-run/export.csv", READ)[0] == 404
     assert get("runs/..%2F..%2Fregistry.sqlite/mcap/0", READ)[0] in (400, 404)
+
+
+def test_a_configured_origin_gets_cors_headers_and_others_still_do_not(tmp_path: Path) -> None:
+    from services.learner.server import serve
+
+    dash = "http://dash.example:3000"
+    server = serve(port=0, root_dir=tmp_path / "root", metrics_port=None, web_port=0, web_cors_origins=[dash])
+    try:
+        url = f"{server.web_url}a2pr.v1.Learner/ListRuns"
+        preflight = urllib.request.Request(
+            url, headers={"Origin": dash, "Access-Control-Request-Method": "POST"}, method="OPTIONS"
+        )
+        with urllib.request.urlopen(preflight, timeout=30) as response:
+            assert response.status == 204
+            assert response.headers["Access-Control-Allow-Origin"] == dash
+            assert "authorization" in response.headers["Access-Control-Allow-Headers"]
+        call = urllib.request.Request(
+            url, data=b"{}", headers={"Content-Type": "application/json", "Origin": dash}, method="POST"
+        )
+        with urllib.request.urlopen(call, timeout=30) as response:
+            assert response.headers["Access-Control-Allow-Origin"] == dash and json.loads(response.read()) == {}
+        other = urllib.request.Request(
+            url, data=b"{}", headers={"Content-Type": "application/json", "Origin": "http://other.example"}
+        )
+        with pytest.raises(urllib.error.HTTPError) as info:
+            urllib.request.urlopen(other, timeout=30)
+        assert info.value.code == 403
+    finally:
+        server.stop()
