@@ -17,7 +17,7 @@ Rules of the port, before anything is served:
 from __future__ import annotations
 
 import io
-import logging
+import json
 import mimetypes
 import re
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -30,8 +30,6 @@ from connectrpc.errors import ConnectError
 from a2pr.v1 import learner_pb2
 from services.learner import connect
 from services.security.tls import is_loopback
-
-log = logging.getLogger(__name__)
 
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 API_PREFIX = f"/{connect.SERVICE}/"
@@ -106,8 +104,6 @@ class ConsoleApp:
         loopback_only: bool,
         cors_origins: Sequence[str] = (),
     ) -> None:
-        import json
-
         self.api = api
         self.bridge = bridge
         self.root_dir = root_dir
@@ -155,7 +151,7 @@ class ConsoleApp:
             return _Tracked(self.api(environ, respond), environ.get("a2pr.socket"))
         if method != "GET":
             return _text(start_response, "405 Method Not Allowed", f"{method} {path[:64]}", [("Allow", "GET")])
-        if path in ("/", "/index.html") or path.startswith("/run/"):
+        if path in ("/", "/index.html"):
             return self._static(start_response, "index.html")
         if path.startswith("/static/"):
             return self._static(start_response, path.removeprefix("/static/"))

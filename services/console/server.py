@@ -8,7 +8,6 @@ key (and client CA for mutual TLS) serve here too.
 
 from __future__ import annotations
 
-import logging
 import ssl
 import threading
 from typing import Any
@@ -17,8 +16,6 @@ from cheroot import wsgi
 from cheroot.ssl.builtin import BuiltinSSLAdapter
 
 from services.security.tls import is_loopback
-
-log = logging.getLogger(__name__)
 
 #: Request line and headers at most this large (a bearer token is at most 4 KiB).
 MAX_HEADER_BYTES = 16 * 1024
