@@ -116,7 +116,7 @@ def add_soak_parser(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     d = SoakConfig()
-    p.add_argument("--runs", type=int, default=d.runs, help=f"runs to go through (default: {d.runs})")
+    p.add_argument("--run-count", dest="runs", type=int, default=d.runs, help=f"runs to go through (default: {d.runs})")
     p.add_argument("--concurrency", type=int, default=d.concurrency, help=f"runs at once (default: {d.concurrency})")
     p.add_argument("--steps", type=int, default=d.steps, help=f"training steps per run (default: {d.steps})")
     p.add_argument(
