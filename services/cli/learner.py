@@ -69,6 +69,14 @@ def add_server_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-resume", action="store_true", help="do not resume runs interrupted by a previous shutdown")
     p.add_argument("--no-mcap", action="store_true", help="do not write MCAP telemetry files")
     p.add_argument(
+        "--tensorboard-dir",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="also write each run's training and evaluation scalars as TensorBoard event files under "
+        "DIR/RUN_ID (`tensorboard --logdir DIR`; needs the tensorboard extra; default: none)",
+    )
+    p.add_argument(
         "--run-threads",
         action="store_true",
         help="train runs in threads of the learner process instead of one process per run (faster to "
@@ -123,6 +131,7 @@ def start_server(args: argparse.Namespace):  # -> services.learner.server.Learne
         web_port=web_port(args),
         web_cors_origins=getattr(args, "web_cors_origin", None) or (),
         web_tls=(tls_cert, tls_key, getattr(args, "tls_client_ca", None)) if tls_cert and tls_key else None,
+        tensorboard_dir=args.tensorboard_dir,
     )
 
 

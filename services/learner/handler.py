@@ -205,7 +205,10 @@ class LearnerHandler:
         device: str = "cpu",
         run_processes: bool = False,
         matmul_precision: str = "highest",
+        tensorboard_dir: Path | None = None,
     ) -> None:
+        # Each run's scalars also as TensorBoard event files under tensorboard_dir/RUN_ID (None: not).
+        self.tensorboard_dir = Path(tensorboard_dir).resolve() if tensorboard_dir is not None else None
         self.device = device  # every run trains on the learner's device (cpu, cuda, cuda:N)
         # and with its float32 matmul precision (process-wide in torch, so not a per-run choice)
         self.matmul_precision = check_matmul_precision(matmul_precision)
@@ -633,6 +636,13 @@ class LearnerHandler:
                     sinks.append(McapSink(self.run_dir(run.run_id), run))
                 except OSError:
                     log.exception("run %s: cannot open its MCAP file; telemetry goes to Prometheus only", run.run_id)
+            if self.tensorboard_dir is not None:
+                from services.telemetry.tensorboard_sink import TensorBoardSink
+
+                try:
+                    sinks.append(TensorBoardSink(self.tensorboard_dir, run.run_id))
+                except OSError as exc:  # a full or read-only disk: the run trains, its other sinks write
+                    log.error("run %s: no TensorBoard events (%s)", run.run_id, exc)
             telemetry = _RunTelemetry(FanOutSink(sinks) if sinks else NullSink(), prometheus)
             self._telemetry[run.run_id] = telemetry
             return telemetry

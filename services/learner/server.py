@@ -119,6 +119,7 @@ def serve(
     web_port: int | None = None,
     web_cors_origins: Sequence[str] = (),
     web_tls: tuple[str, str, str | None] | None = None,
+    tensorboard_dir: Path | str | None = None,
 ) -> LearnerServer:
     """Start the learner on ``host:port`` with runs under ``root_dir``; ``metrics_port=None``
     disables the Prometheus endpoint (0 picks a free port). Resumes INTERRUPTED runs.
@@ -138,6 +139,8 @@ def serve(
     the Connect protocol through the same interceptors, stream caps and servicer as the gRPC port
     (``services.learner.connect``) and the console (``services.console``); ``web_tls`` (cert, key,
     client CA or None) makes it HTTPS; ``web_cors_origins``: other origins whose pages may call it.
+    ``tensorboard_dir``: each run's training and evaluation scalars also go to TensorBoard event
+    files under ``tensorboard_dir/RUN_ID`` (the ``tensorboard`` extra; ``tensorboard --logdir``).
     """
     import torch
 
@@ -162,7 +165,12 @@ def serve(
         run_processes=run_processes,
         final_results_wait_s=final_results_wait_s,
         finished_telemetry_keep=finished_telemetry_keep,
+        tensorboard_dir=Path(tensorboard_dir) if tensorboard_dir is not None else None,
     )
+    if tensorboard_dir is not None:
+        from a2pr_core.extras import require
+
+        require("tensorboard", "--tensorboard-dir")  # at start, not at the first run
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=max_workers, thread_name_prefix="a2pr-grpc"),
         options=[

@@ -72,3 +72,32 @@ def test_runs_export_format_tensorboard(tmp_path: Path) -> None:
     )
     assert "eval/normalized_score" in scalars(out / "r1")
     assert main(["runs", "export", "r1", "--root", str(tmp_path / "root")]) == 2  # no format given
+
+
+def test_a_learner_with_a_tensorboard_dir_writes_each_runs_scalars_live(tmp_path: Path, data_dir: Path) -> None:
+    """`a2pr learner serve --tensorboard-dir DIR`: a real run's training scalars and a reported
+    evaluation land under DIR/RUN_ID, read back with TensorBoard's reader."""
+    import time
+
+    from services.learner.client import LearnerClient
+    from services.learner.server import serve
+
+    tb = tmp_path / "tb"
+    server = serve(port=0, root_dir=tmp_path / "root", metrics_port=None, data_dir=data_dir, tensorboard_dir=tb)
+    try:
+        with LearnerClient(server.address) as client:
+            run = client.start(
+                "td3bc", "hopper-random", 60, dataset="tiny-hopper.hdf5", checkpoint_every=30, log_every=20
+            )
+            deadline = time.monotonic() + 120
+            while not client.get(run.run_id).state.ended and time.monotonic() < deadline:
+                time.sleep(0.2)
+            assert client.report(run.run_id, [EvalResult(step=60, kind=EvalKind.RETURNS, normalized_score=3.5)]) == (
+                1,
+                0,
+            )
+    finally:
+        server.stop()  # closes every run's telemetry: the event file is flushed
+    got = scalars(tb / run.run_id)
+    assert [s for s, _, _ in got["train/critic_loss"]] == [20, 40, 60]
+    assert got["eval/normalized_score"][0][:2] == (60, 3.5)
