@@ -586,7 +586,8 @@ def _final10_value(rec: dict[str, Any], key: str) -> float:
 LOCOMOTION_SIDE_CLAIMS: tuple[tuple[str, str], ...] = (
     (
         "value estimation",
-        "on halfcheetah-medium, A2PR's mean |Q - MC| <= TD3+BC's and IQL's, and its Monte-Carlo true Q >= theirs",
+        "on halfcheetah-medium, A2PR's mean absolute error of Q against the Monte-Carlo return <= TD3+BC's and "
+        "IQL's, and its Monte-Carlo true Q >= theirs",
     ),
     (
         "noisy states",
