@@ -1,18 +1,20 @@
 #!/usr/bin/env bash
-# The budget profile's cells in the background, one chain per core. Each chain runs its own
-# suite's cells (core 0: the maze, TD3+BC then A2PR; core 1: the mixed suite, TD3+BC and IQL
-# then A2PR), then helps with the other suite's A2PR cells: a cell that the other chain trains
-# holds its lock and is skipped (runner.cell_lock), so no cell is trained twice and neither
-# core idles while the other still has cells to start. Every call resumes: a cell already in
-# results/ is skipped, one in progress continues from its last checkpoint.
+# The budget profile's cells still to train, in the background, one chain per core (the side
+# studies are done; BUDGET_STAGES in a2pr_core/experiments/suites.py). Core 0 trains the main
+# table's A2PR cells (locomotion, then maze-behind); core 1 the baselines' (the authors' IQL on
+# mixed, maze-behind's TD3+BC, locomotion's TD3+BC and IQL), then helps with the A2PR cells: a
+# cell that the other chain trains holds its lock and is skipped (runner.cell_lock), so no cell
+# is trained twice and neither core idles while the other still has cells to start. Every call
+# resumes: a cell already in results/ is skipped, one in progress continues from its last
+# checkpoint.
 #
-#   scripts/budget_background.sh start [maze|mixed]  # both chains (or one), at the lowest CPU priority
-#   scripts/budget_background.sh stop [maze|mixed]   # SIGTERM: each cell in progress checkpoints where it is
+#   scripts/budget_background.sh start [a2pr|baselines]  # both chains (or one), at the lowest CPU priority
+#   scripts/budget_background.sh stop [a2pr|baselines]   # SIGTERM: each cell in progress checkpoints where it is
 #   scripts/budget_background.sh status              # what runs, and each suite's progress
 #
 # Stopping one chain frees its core (for a test run, say) while the other goes on.
 #
-# Logs: ~/.cache/a2pr/suite/{maze,mixed}.log. Finished cells are published under results/budget/
+# Logs: ~/.cache/a2pr/suite/{a2pr,baselines}.log. Finished cells are published under results/budget/
 # and are committed with `a2pr suite commit --profile budget` (docs/results.md). `nice` alone
 # does not lower a setsid job's share of its core while the kernel's autogroup scheduling is on
 # (every setsid is a new group and CPU is shared between groups first), so each chain's group
@@ -24,8 +26,8 @@ A2PR=.venv/bin/a2pr
 RUN="$A2PR suite run --profile budget --jobs 1"
 # name, core, then the chain's runs in order
 chains=(
-  "maze 0 maze:td3bc maze:a2pr mixed:a2pr"
-  "mixed 1 mixed:td3bc,iql mixed:a2pr maze:a2pr"
+  "a2pr 0 locomotion:a2pr maze-behind:a2pr"
+  "baselines 1 mixed:iql maze-behind:td3bc locomotion:td3bc,iql locomotion:a2pr maze-behind:a2pr"
 )
 
 chain_pid() {  # the chain's process group leader, if it is alive
@@ -36,7 +38,7 @@ chain_pid() {  # the chain's process group leader, if it is alive
 }
 
 only="${2:-}"
-case "$only" in ""|maze|mixed) ;; *) echo "$0: no chain named '$only' (maze, mixed)" >&2; exit 2 ;; esac
+case "$only" in ""|a2pr|baselines) ;; *) echo "$0: no chain named '$only' (a2pr, baselines)" >&2; exit 2 ;; esac
 
 case "${1:-status}" in
   start)
