@@ -36,6 +36,11 @@ ACTOR_ENV_VARS = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OMP_WAIT_POLI
 #: Ray waits 30 s for a new head's GCS to write its port; on a 2-core machine with both cores busy
 #: it took longer, and `a2pr up` went on without evaluators. 120 s unless the caller set it.
 RAY_START_ENV_VARS = {"RAY_gcs_server_port_wait_time_s": "120"}
+#: Ray also waits a fixed 30 s (not configurable) for a new node's raylet to register with the
+#: GCS, and raises when it has not; on a loaded 2-core machine that happened once in a hundred
+#: starts. A local start that timed out is cleaned up (the processes it started are killed) and
+#: tried again, up to this many times in all.
+LOCAL_START_ATTEMPTS = 3
 
 
 def init_ray(address: str | None = None, num_cpus: int | None = None, temp_dir: str | None = None) -> None:
@@ -70,10 +75,88 @@ def init_ray(address: str | None = None, num_cpus: int | None = None, temp_dir: 
             kwargs: dict[str, Any] = {"num_cpus": num_cpus, "include_dashboard": False, "log_to_driver": False}
             if temp_dir:
                 kwargs["_temp_dir"] = temp_dir
-            ray.init(**kwargs)
+            _start_local_ray(ray, kwargs)
     finally:
         for sig, handler in handlers.items():
             signal.signal(sig, handler)
+
+
+def _start_local_ray(ray: Any, kwargs: dict[str, Any], attempts: int = LOCAL_START_ATTEMPTS) -> None:
+    """``ray.init(**kwargs)`` for a new local node, tried again when the node's raylet did not
+    register in Ray's fixed 30 s: the processes the failed try started (gcs_server, raylet, the
+    reaper; Ray keeps no handle on them once ``Node()`` raised) are killed first, so a retry
+    starts clean and nothing is left listening."""
+    for attempt in range(1, attempts + 1):
+        before = _descendants(os.getpid())
+        try:
+            ray.init(**kwargs)
+            return
+        except Exception as exc:
+            if "timed out during startup" not in str(exc):
+                raise
+            started = _descendants(os.getpid()) - before
+            _kill(started)
+            if attempt == attempts:
+                raise RuntimeError(
+                    f"a local Ray node did not start: its raylet did not register in Ray's 30 s, {attempts} "
+                    "times (the machine is overloaded?); start Ray yourself (`ray start --head`) and pass "
+                    "its address"
+                ) from exc
+            log.warning(
+                "local Ray did not start (try %d of %d: %s); killed the %d processes it started, trying again",
+                attempt,
+                attempts,
+                exc,
+                len(started),
+            )
+
+
+def _descendants(root: int) -> set[int]:
+    """The pids below ``root`` in the process tree, from /proc (empty where there is none)."""
+    parents: dict[int, int] = {}
+    try:
+        entries = os.listdir("/proc")
+    except OSError:
+        return set()
+    for name in entries:
+        if not name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{name}/stat", "rb") as f:
+                stat = f.read()
+        except OSError:
+            continue
+        # "pid (comm) state ppid ...": comm may hold spaces and parentheses, so split after its last ')'.
+        fields = stat[stat.rfind(b")") + 2 :].split()
+        parents[int(name)] = int(fields[1])
+    found: set[int] = set()
+    frontier = [root]
+    while frontier:
+        pid = frontier.pop()
+        for child, parent in parents.items():
+            if parent == pid and child not in found:
+                found.add(child)
+                frontier.append(child)
+    return found
+
+
+def _kill(pids: set[int], wait_s: float = 10.0) -> None:
+    """SIGKILL ``pids`` and reap those that are this process's children."""
+    for pid in pids:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+    deadline = time.monotonic() + wait_s
+    for pid in pids:
+        while time.monotonic() < deadline:
+            try:
+                done, _ = os.waitpid(pid, os.WNOHANG)
+            except ChildProcessError:  # not our child, or already reaped
+                break
+            if done:
+                break
+            time.sleep(0.05)
 
 
 def _main_thread_signal_handlers() -> dict[int, Any]:

@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -56,7 +58,7 @@ def start(args: list[str], tmp: Path) -> tuple[subprocess.Popen[bytes], Path]:
     return proc, log
 
 
-def wait_for(proc: subprocess.Popen[bytes], log: Path, pattern: str, timeout: float = 180.0) -> None:
+def wait_for(proc: subprocess.Popen[bytes], log: Path, pattern: str, timeout: float = 300.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if re.search(pattern, log.read_text(errors="replace")):
@@ -182,6 +184,48 @@ def test_init_ray_gives_a_new_head_two_minutes_to_start(monkeypatch: pytest.Monk
     monkeypatch.setenv("RAY_gcs_server_port_wait_time_s", "300")
     pool.init_ray("127.0.0.1:1")
     assert seen == ["120", "300"]
+
+
+# A real local start whose first raylet "does not register": the patched lookup raises Ray's
+# own timeout once, after gcs_server and the raylet are up, as Ray's 30 s wait does on a loaded
+# machine. What the child prints: the Ray daemons alive below it, and a task's answer.
+RETRY_CHILD = """
+import os, ray, ray._private.services as services
+from services.evaluator import pool
+real, calls = services.get_node, []
+def flaky(*a, **kw):
+    calls.append(1)
+    if len(calls) == 1:
+        raise Exception("The current node timed out during startup. (simulated)")
+    return real(*a, **kw)
+services.get_node = flaky
+pool.init_ray(num_cpus=1, temp_dir=os.environ["RAY_TMP"])
+names = []
+for pid in pool._descendants(os.getpid()):
+    try:
+        names.append(open(f"/proc/{pid}/comm").read().strip())
+    except OSError:
+        pass
+print("daemons", sorted(n for n in names if n in ("gcs_server", "raylet")))
+print("answer", ray.get(ray.remote(lambda: 6 * 7).remote()))
+ray.shutdown()
+"""
+
+
+def test_a_local_ray_that_timed_out_starting_is_cleaned_up_and_started_again(tmp_path: Path) -> None:
+    ray_tmp = tempfile.mkdtemp(prefix="a2pr-ray-")  # Ray's socket paths must stay under 108 bytes
+    env = {**clean_env(tmp_path), "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_TMP": ray_tmp}
+    try:
+        out = subprocess.run(
+            [sys.executable, "-c", RETRY_CHILD], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300
+        )
+    finally:
+        shutil.rmtree(ray_tmp, ignore_errors=True)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "try 1 of 3" in out.stderr and "trying again" in out.stderr, out.stderr[-3000:]
+    # One gcs_server and one raylet: the first try's were killed, not left beside the second's.
+    assert "daemons ['gcs_server', 'raylet']" in out.stdout, out.stdout
+    assert "answer 42" in out.stdout, out.stdout
 
 
 def test_a2pr_up_reports_a_refused_setting_without_a_traceback(tmp_path: Path) -> None:
