@@ -32,14 +32,6 @@ ARENA_SIZE = 7.0  # the free space is [0, ARENA_SIZE]^2
 AGENT_RADIUS = 0.2
 
 
-def layout_start(env_id: str) -> tuple[float, float]:
-    """The start of the registered maze environment ``env_id`` (its ``start`` argument)."""
-    import a2pr_core.envs.registration  # noqa: F401  (the a2pr/* ids)
-
-    x, y = gym.spec(env_id).kwargs.get("start", DEFAULT_START)
-    return (float(x), float(y))
-
-
 def _mjcf(gear: float, damping: float, timestep: float, goals: Sequence[Sequence[float]] | np.ndarray) -> str:
     half = ARENA_SIZE / 2
     t = 0.1  # wall half-thickness

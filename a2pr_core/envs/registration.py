@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-from a2pr_core.envs.maze import BEHIND_START
+from a2pr_core.envs.maze import BEHIND_START, DEFAULT_START
 
 if "a2pr/MultiTargetMaze-v0" not in gym.registry:
     gym.register(
@@ -17,3 +17,9 @@ if "a2pr/MultiTargetMazeBehind-v0" not in gym.registry:
         entry_point="a2pr_core.envs.maze:MultiTargetMazeEnv",
         kwargs={"start": BEHIND_START},
     )
+
+
+def layout_start(env_id: str) -> tuple[float, float]:
+    """The start of the registered maze environment ``env_id`` (its ``start`` argument)."""
+    x, y = gym.spec(env_id).kwargs.get("start", DEFAULT_START)
+    return (float(x), float(y))

@@ -208,10 +208,10 @@ def _curves(args: argparse.Namespace) -> int:
 
 
 def _rebuild(args: argparse.Namespace) -> int:
-    from a2pr_core.data.factory import zoo
+    from a2pr_core.data.factory import pins
 
     try:
-        rows = zoo.rebuild_datasets(
+        rows = pins.rebuild_datasets(
             args.envs or None, size=args.size, data_dir=args.data_dir, record=args.record, progress=not args.no_progress
         )
     except ValueError as exc:

@@ -448,7 +448,7 @@ def _stamp(metadata: dict) -> dict:
 
 def _generate_maze(size: int, seed: int, progress: bool, name: str = "maze") -> tuple[Transitions, dict]:
     from a2pr_core.data.factory.maze_data import collect_maze, maze_variant
-    from a2pr_core.envs.maze import layout_start
+    from a2pr_core.envs.registration import layout_start
 
     spec = parse_task(name).env
     transitions, stats = collect_maze(

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from a2pr_core.data.factory import catalog, zoo
+from a2pr_core.data.factory import catalog, pins, zoo
 from a2pr_core.data.factory.lean_sac import (
     LeanSAC,
     LeanSACConfig,
@@ -170,18 +170,18 @@ def test_train_lean_resumes_and_ships(tmp_path: Path, monkeypatch: pytest.Monkey
     assert catalog.read_metadata(medium)["zoo"]["medium"]["step"] == m["medium"]["step"]
 
     # Every dataset of that zoo, recorded, then made again in an empty data dir: the same arrays.
-    recorded = zoo.rebuild_datasets(["hopper"], size=250, data_dir=tmp_path / "d1", record=True)
+    recorded = pins.rebuild_datasets(["hopper"], size=250, data_dir=tmp_path / "d1", record=True)
     assert len(recorded) == len(catalog.KINDS)
-    assert json.loads((tmp_path / "zoo" / "hopper" / zoo.DATASETS_FILE).read_text())["datasets"]
-    again = zoo.rebuild_datasets(["hopper"], size=250, data_dir=tmp_path / "d2")
+    assert json.loads((tmp_path / "zoo" / "hopper" / pins.DATASETS_FILE).read_text())["datasets"]
+    again = pins.rebuild_datasets(["hopper"], size=250, data_dir=tmp_path / "d2")
     assert [r["sha256"] for r in again] == [r["sha256"] for r in recorded]
     assert all(r["match"] for r in again)
-    digests = tmp_path / "zoo" / "hopper" / zoo.DATASETS_FILE
+    digests = tmp_path / "zoo" / "hopper" / pins.DATASETS_FILE
     tampered = json.loads(digests.read_text())
     tampered["datasets"]["hopper-random-n250"]["sha256"] = "0" * 64
     digests.write_text(json.dumps(tampered))
     assert [
-        r["name"] for r in zoo.rebuild_datasets(["hopper"], size=250, data_dir=tmp_path / "d2") if not r["match"]
+        r["name"] for r in pins.rebuild_datasets(["hopper"], size=250, data_dir=tmp_path / "d2") if not r["match"]
     ] == ["hopper-random-n250"]
 
 

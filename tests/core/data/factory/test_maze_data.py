@@ -114,7 +114,8 @@ def test_maze_behind_puts_the_reward_4_goal_behind_the_data_mean_action(tmp_path
     the default layout it points at it."""
     from a2pr_core.data.factory.catalog import make_dataset
     from a2pr_core.data.loaders import load_dataset_file
-    from a2pr_core.envs.maze import BEHIND_START, layout_start
+    from a2pr_core.envs.maze import BEHIND_START
+    from a2pr_core.envs.registration import layout_start
     from a2pr_core.envs.tasks import make_env, parse_task
     from a2pr_core.experiments.report import maze_start_actions
 
