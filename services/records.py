@@ -1,7 +1,7 @@
 """Domain records of the service layer: runs, training progress, checkpoints, evaluation results.
 
 Plain frozen dataclasses shared by the learner, the telemetry sinks, the evaluator and the CLI.
-They mirror ``proto/a2pr/v1`` one to one; ``services.learner.serde`` converts between the two,
+They mirror ``proto/a2pr/v1`` one to one; ``services.serde`` converts between the two,
 so protobuf types stay at the gRPC and MCAP edges.
 """
 

@@ -173,7 +173,7 @@ def cmd_list(args: argparse.Namespace) -> int:
     if args.json:
         from google.protobuf import json_format
 
-        from services.learner import serde
+        from services import serde
 
         print(json.dumps([json_format.MessageToDict(serde.run_to_proto(r)) for r in runs], indent=2))
         return 0
@@ -192,7 +192,7 @@ def cmd_list(args: argparse.Namespace) -> int:
 def cmd_show(args: argparse.Namespace) -> int:
     from google.protobuf import json_format
 
-    from services.learner import serde
+    from services import serde
 
     with _client(args) as client:
         try:

@@ -16,7 +16,7 @@ from typing import Any
 import grpc
 
 from a2pr.v1 import learner_pb2, learner_pb2_grpc
-from services.learner import serde
+from services import serde
 from services.records import (
     CheckpointBlob,
     EvalResult,

@@ -23,7 +23,7 @@ from typing import Any, TypeVar
 import grpc
 
 from a2pr.v1 import learner_pb2, learner_pb2_grpc
-from services.learner import serde
+from services import serde
 from services.learner.handler import InvalidArgument, LearnerHandler, NotFound, ResourceExhausted
 from services.learner.registry import StorageError, is_storage_full
 from services.security.text import TextError, check_request_text, escape_controls

@@ -27,7 +27,7 @@ from pathlib import Path
 
 from mcap_protobuf.writer import Writer
 
-from services.learner import serde
+from services import serde
 from services.records import CheckpointInfo, EvalKind, EvalResult, RunInfo, TrainingProgress
 
 TOPIC_CONFIG = "/run/config"

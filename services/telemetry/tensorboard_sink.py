@@ -102,7 +102,7 @@ def export_tensorboard(run_dir: Path, log_dir: Path, topics: Sequence[str] | Non
     directory are removed first, so exporting twice does not show every point twice. Returns
     the number of scalars written.
     """
-    from services.learner import serde
+    from services import serde
     from services.telemetry.export import read_run
     from services.telemetry.mcap_sink import EVAL_TOPICS, TOPIC_METRICS
 

@@ -7,10 +7,9 @@ from prometheus_client import CollectorRegistry
 
 from a2pr.v1 import telemetry_pb2
 from a2pr_core.evaluation import EvalKind
-from services import records
+from services import records, serde
 from services.evaluator import actors
 from services.evaluator.metrics import EvaluatorMetrics, sigma_label
-from services.learner import serde
 
 
 def test_kinds_are_the_apis_names() -> None:

@@ -244,7 +244,7 @@ def test_watch_sends_every_result_of_a_report_while_an_evaluators_stream_closes(
 
 def test_each_invalid_request_gets_its_status_code_and_the_server_stays_up(learner) -> None:
     from a2pr.v1 import learner_pb2, learner_pb2_grpc, telemetry_pb2
-    from services.learner import serde
+    from services import serde
     from services.records import TrainingSpec
 
     channel = grpc.insecure_channel(learner.address)

@@ -1,4 +1,4 @@
-"""Round trips of every proto <-> domain pair in services.learner.serde."""
+"""Round trips of every proto <-> domain pair in services.serde."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from a2pr.v1 import learner_pb2, telemetry_pb2
-from services.learner import serde
+from services import serde
 from services.records import (
     CheckpointChunk,
     CheckpointInfo,
