@@ -22,9 +22,10 @@ from typing import Any, cast
 import torch
 from torch import nn
 
-from a2pr_core.algos.base import Algorithm, Metrics, make_adam
+from a2pr_core.algos.base import Algorithm, Metrics
 from a2pr_core.data.dataset import Batch, TransitionBuffer
 from a2pr_core.nets import MLP, VAE, Actor, TwinQ, ValueNet
+from a2pr_core.torchutil import make_adam
 
 # (seed, source parameter, kind): kind "w" is an nn.Linear weight (stored transposed), "b" a bias.
 Source = tuple[int, torch.Tensor, str]  # (seed, that seed's parameter, "w" or "b")

@@ -30,9 +30,9 @@ from torch.func import functional_call, grad_and_value
 
 from a2pr_core import bench, losses
 from a2pr_core.algos import build_algorithm
-from a2pr_core.algos.base import optimizer_step
 from a2pr_core.config import resolve_algo_config
 from a2pr_core.threads import configure_threads
+from a2pr_core.torchutil import optimizer_step
 
 CPU = torch.device("cpu")
 BATCH = 256

@@ -5,11 +5,12 @@ from __future__ import annotations
 import torch
 
 from a2pr_core.algos.a2pr import A2PR
-from a2pr_core.algos.base import Algorithm, soft_update
+from a2pr_core.algos.base import Algorithm
 from a2pr_core.algos.iql import IQL
 from a2pr_core.algos.sac import A2PRSAC
 from a2pr_core.algos.td3 import TD3BC
 from a2pr_core.config import AlgoConfig
+from a2pr_core.torchutil import soft_update
 
 ALGORITHM_CLASSES: dict[str, type[Algorithm]] = {"a2pr": A2PR, "td3bc": TD3BC, "iql": IQL, "a2pr_sac": A2PRSAC}
 

@@ -14,11 +14,12 @@ from typing import Any, Protocol
 import torch
 
 from a2pr_core import losses
-from a2pr_core.algos.base import Metrics, optimizer_step, seeded_init
+from a2pr_core.algos.base import Metrics
 from a2pr_core.algos.td3 import TD3Family
 from a2pr_core.config import A2PRConfig
 from a2pr_core.data.dataset import Batch
 from a2pr_core.nets import ARCHS, VAE, ValueNet
+from a2pr_core.torchutil import optimizer_step, seeded_init
 
 
 class _ActionVAE(Protocol):

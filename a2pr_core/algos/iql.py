@@ -17,10 +17,11 @@ import numpy as np
 import torch
 
 from a2pr_core import losses
-from a2pr_core.algos.base import Algorithm, Metrics, optimizer_step, seeded_init, soft_update
+from a2pr_core.algos.base import Algorithm, Metrics
 from a2pr_core.config import IQLConfig
 from a2pr_core.data.dataset import Batch, Dataset
 from a2pr_core.nets import ARCHS, Actor, GaussianActor, TwinQ, ValueNet, orthogonal_init_
+from a2pr_core.torchutil import optimizer_step, seeded_init, soft_update
 
 # dataset_utils.D4RLDataset(clip_to_eps=True, eps=1e-5): the log-likelihood of an action on the
 # boundary of the action box stays finite.

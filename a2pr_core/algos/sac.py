@@ -21,10 +21,11 @@ from torch import nn
 
 from a2pr_core import losses
 from a2pr_core.algos.a2pr import aapc_target
-from a2pr_core.algos.base import Algorithm, Metrics, optimizer_step, seeded_init, soft_update
+from a2pr_core.algos.base import Algorithm, Metrics
 from a2pr_core.config import A2PRSACConfig
 from a2pr_core.data.dataset import Batch
 from a2pr_core.nets import ARCHS, VAE, TwinQ, ValueNet, mlp
+from a2pr_core.torchutil import optimizer_step, seeded_init, soft_update
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 

@@ -9,9 +9,10 @@ from typing import Any
 import torch
 
 from a2pr_core import losses
-from a2pr_core.algos.base import Algorithm, Metrics, optimizer_step, seeded_init, soft_update
+from a2pr_core.algos.base import Algorithm, Metrics
 from a2pr_core.data.dataset import Batch
 from a2pr_core.nets import Actor, ArchSpec, TwinQ
+from a2pr_core.torchutil import optimizer_step, seeded_init, soft_update
 
 
 class TD3Family(Algorithm):

@@ -43,10 +43,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from a2pr_core.algos.base import make_adam, optimizer_step, seeded_init, soft_update
 from a2pr_core.data.factory.policies import SACActor, SACPolicy
 from a2pr_core.data.paths import atomic_path
 from a2pr_core.envs.tasks import make_env
+from a2pr_core.torchutil import make_adam, optimizer_step, seeded_init, soft_update
 
 logger = logging.getLogger(__name__)
 
