@@ -13,9 +13,8 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-PAGES = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
-# Pages whose history is still being rewritten by their owners (tracked, not yet clean).
-ISSUE_REFERENCES_PENDING = {"docs/reliability.md"}
+# docs/bench/NOTES.md (the dated log of measurements) is held to the same links, commands and wording.
+PAGES = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md")), *sorted((REPO / "docs" / "bench").glob("*.md"))]
 
 
 def _name(page: Path) -> str:
@@ -90,7 +89,7 @@ def test_every_relative_link_resolves(page: Path) -> None:
     assert not broken, f"{_name(page)}: {broken}"
 
 
-@pytest.mark.parametrize("page", [p for p in PAGES if _name(p) not in ISSUE_REFERENCES_PENDING], ids=_name)
+@pytest.mark.parametrize("page", PAGES, ids=_name)
 def test_no_page_refers_to_an_issue(page: Path) -> None:
     hits = re.findall(r".{0,40}\bissues?\b(?: \d+|'s)?.{0,20}", page.read_text(), re.I)
     assert not hits, f"{_name(page)}: {hits}"
