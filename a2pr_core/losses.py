@@ -89,24 +89,25 @@ def official_constraint(
     a_data: torch.Tensor,
     adv_vae: torch.Tensor,
     adv_data: torch.Tensor,
-    w2: float,
+    scale: float,
     threshold: float,
     use_aapc: bool,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The official code's AAPC target and weight (docs/algorithm.md section 2).
 
     ``a_tilde = a_vae if A_vae >= A_data else a``;
-    ``weight = w2 * (1(A_vae >= eps_A) OR 1(A_data > eps_A))``: 0 or w2, never 2 w2 (the authors
-    add two bool tensors, which torch evaluates as a logical OR), or ``w2`` everywhere when the
-    advantage test is ablated. ``a_vae`` is not detached (the official code lets gradient flow
-    through the VAE path). Returns (a_tilde, weight, chose_vae).
+    ``weight = scale * (1(A_vae >= eps_A) OR 1(A_data > eps_A))``: 0 or scale, never 2 scale (the
+    authors add two bool tensors, which torch evaluates as a logical OR), or ``scale`` everywhere
+    when the advantage test is ablated. The authors' scale is w2; A2PR passes 1 and multiplies
+    every rule's mask by w2 in its actor step. ``a_vae`` is not detached (the official code lets
+    gradient flow through the VAE path). Returns (a_tilde, weight, chose_vae).
     """
     chose_vae = adv_vae >= adv_data
     a_tilde = torch.where(chose_vae, a_vae, a_data)
     if use_aapc:
-        weight = w2 * torch.logical_or(adv_vae >= threshold, adv_data > threshold).to(a_data.dtype)
+        weight = scale * torch.logical_or(adv_vae >= threshold, adv_data > threshold).to(a_data.dtype)
     else:
-        weight = torch.full_like(adv_data, w2)
+        weight = torch.full_like(adv_data, scale)
     return a_tilde, weight, chose_vae
 
 

@@ -5,13 +5,15 @@ are A2PR's; the actor is a tanh-Gaussian with an auto-tuned entropy temperature,
 back up the soft value. The step order follows the official A2PR code: critics, V, VAE, actor,
 targets; advantages use V(s) from before this step's V update. ``variant`` applies to every step
 as in A2PR: the V target (official: ``min(r + gamma (1-d) soft backup of the updated critics, y)``,
-paper: ``min_i Q_i(s, a)``) and the actor's constraint (``a2pr.aapc_target`` on the sampled
-action ``a_pi``: official ``VAE(s, a_pi)`` with the 0-or-w2 weight, paper ``a_bar`` with ``w2``).
+paper: ``min_i Q_i(s, a)``) and the actor's constraint (``a2pr.constraint_rule``'s rule on the
+sampled action ``a_pi``: official ``VAE(s, a_pi)`` with the 0-or-w2 weight, paper ``a_bar`` with
+``w2``).
 """
 
 from __future__ import annotations
 
 import copy
+import functools
 import math
 from typing import cast
 
@@ -20,7 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from a2pr_core import losses
-from a2pr_core.algos.a2pr import aapc_target
+from a2pr_core.algos.a2pr import AAPCInputs, constraint_rule
 from a2pr_core.algos.base import Algorithm, Metrics
 from a2pr_core.config import A2PRSACConfig
 from a2pr_core.data.dataset import Batch
@@ -90,6 +92,7 @@ class A2PRSAC(Algorithm):
             lrs["vae"] = config.vae_lr
         self._install(seeded_init(seed, build), lrs)
         self.target_entropy = config.target_entropy or -float(act_dim)
+        self.constraint = constraint_rule(config)
 
     @property
     def actor(self) -> GaussianActor:
@@ -141,18 +144,10 @@ class A2PRSAC(Algorithm):
             a_pi, logp = self.actor.sample(s, self.randn(a.shape))
             q_pi = self.critic.q1_value(s, a_pi)
             lmbda = losses.q_normalizer(cfg.alpha, q_pi)
-            target, weight, chose = aapc_target(
-                cfg,
-                self.vae if "vae" in self.networks else None,
-                self.critic,
-                s,
-                a,
-                a_pi,
-                v_old,
-                adv_data,
-                lambda: self.randn((len(s), 2 * self.act_dim)),
-            )
-            reg_loss, constraint = losses.regularized_actor_loss(lmbda, q_pi, a_pi, target, weight)
+            noise = functools.partial(self.randn, (len(s), 2 * self.act_dim))
+            inputs = AAPCInputs(s, a, a_pi, v_old, adv_data, self.critic, self.vae if cfg.use_epbl else None, noise)
+            target, mask, chose = self.constraint(cfg, inputs)
+            reg_loss, constraint = losses.regularized_actor_loss(lmbda, q_pi, a_pi, target, cfg.w2 * mask)
             actor_loss = reg_loss + temp * logp.mean()
             optimizer_step(self.optimizers["actor"], self.params("actor"), actor_loss)
             log_temp = self.temperature.log_value
