@@ -16,7 +16,7 @@ from a2pr_core.torchutil import optimizer_step, seeded_init, soft_update
 
 
 class TD3Family(Algorithm):
-    """Actor, twin critics and their targets; ``critic_step`` and ``finish_actor_step``."""
+    """Actor, twin critics and their targets; ``critic_step`` and ``soft_update_targets``."""
 
     def _td3_networks(self, arch: ArchSpec) -> dict[str, torch.nn.Module]:
         actor = Actor(self.obs_dim, self.act_dim, arch.actor, self.max_action)
