@@ -26,7 +26,7 @@ import torch
 
 from a2pr_core.algos import Algorithm, build_algorithm
 from a2pr_core.checkpoint import checkpoint_bytes, checkpoint_path, list_checkpoints, load_checkpoint, save_checkpoint
-from a2pr_core.config import TrainConfig, config_to_dict
+from a2pr_core.config import ALGO_CONFIGS, AlgoConfig, TrainConfig, config_to_dict
 from a2pr_core.data.dataset import Dataset, DatasetError, ObservationNormalizer, TransitionBuffer, validate_arrays
 from a2pr_core.data.paths import atomic_path
 from a2pr_core.envs.tasks import make_env, parse_task
@@ -135,7 +135,9 @@ class Trainer:
         callbacks: Sequence[TrainingCallbacksBase] = (),
         evaluate: bool = True,
         progress: bool = False,
+        algo_config: AlgoConfig | None = None,
     ) -> None:
+        # ``algo_config``: the caller's ``config.algo_config()``, already resolved (None: resolve it here).
         self.config = config
         self.out_dir = Path(out_dir)
         self.callbacks = list(callbacks)
@@ -160,7 +162,9 @@ class Trainer:
             obs_dim=obs_dim,
             act_dim=act_dim,
         )
-        self.algo_config = config.algo_config()
+        if algo_config is not None and not isinstance(algo_config, ALGO_CONFIGS[config.algo]):
+            raise TypeError(f"algo_config: a {type(algo_config).__name__} for algo {config.algo!r}")
+        self.algo_config = algo_config if algo_config is not None else config.algo_config()
         self.normalizer = (
             ObservationNormalizer.from_observations(dataset.observations)
             if self.algo_config.normalize_states
