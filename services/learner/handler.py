@@ -29,20 +29,20 @@ from a2pr_core.checkpoint import checkpoint_path, list_checkpoints
 from a2pr_core.config import (
     API_DATASET_NAME_PATTERN,
     API_DATASET_NAMES,
+    AlgoConfig,
     ConfigError,
     TrainConfig,
     config_to_dict,
     short_name,
 )
-from a2pr_core.data import load_dataset
 from a2pr_core.data.factory import catalog
 from a2pr_core.data.paths import default_data_dir
 from a2pr_core.envs.tasks import parse_task
 from a2pr_core.evaluation import EvalReport
 from a2pr_core.precision import check_matmul_precision
-from a2pr_core.training import Trainer, TrainingCallbacksBase
+from a2pr_core.training import TrainingCallbacksBase
 from services.learner.registry import RunRegistry, StorageError
-from services.learner.run_process import RunFailed, RunJob, RunProcess
+from services.learner.run_process import RunFailed, RunProcess
 from services.learner.streams import (
     CHUNK_SIZE,
     FINAL_RESULTS_WAIT_S,
@@ -50,6 +50,7 @@ from services.learner.streams import (
     CheckpointSignal,
     checkpoint_chunks,
 )
+from services.learner.train_job import TrainJob, train_job
 from services.records import (
     CheckpointChunk,
     CheckpointInfo,
@@ -107,8 +108,8 @@ class ResourceExhausted(LearnerError):
 class ResolvedSpec:
     """A validated spec: the core's TrainConfig, the resolved algorithm config and the dataset."""
 
-    train_config: Any  # a2pr_core.config.TrainConfig
-    algo_config: dict[str, Any]
+    train_config: TrainConfig
+    algo_config: AlgoConfig  # train_config.algo_config(), resolved once, here
     dataset_source: str  # a file path under the data directory, or a factory name
 
 
@@ -282,7 +283,7 @@ class LearnerHandler:
         source = self._resolve_dataset(cfg.dataset_name, cfg.dataset_size)
         self._check_dataset_fits(source, cfg)
         train_config = dataclasses.replace(cfg, dataset=source)
-        return ResolvedSpec(train_config, config_to_dict(algo_config), source)
+        return ResolvedSpec(train_config, algo_config, source)
 
     def _check_dataset_fits(self, source: str, cfg: TrainConfig) -> None:
         """Refuse a dataset made for another environment than the task's, before the run starts."""
@@ -355,9 +356,10 @@ class LearnerHandler:
             cfg = resolved.train_config
             run_id = f"{time.strftime('%Y%m%d-%H%M%S')}-{cfg.algo}-{cfg.task}-{uuid.uuid4().hex[:6]}"
             run = self.registry.create_run(
-                run_id, spec, config_to_dict(cfg), resolved.algo_config, total_steps=cfg.steps
+                run_id, spec, config_to_dict(cfg), config_to_dict(resolved.algo_config), total_steps=cfg.steps
             )
-            self._launch(run, cfg, resolved.dataset_source, spec.evaluate_in_learner)
+            job = self._job(run_id, cfg, resolved.algo_config, resolved.dataset_source, spec.evaluate_in_learner)
+            self._launch(run, job)
         return self.get_run(run_id)
 
     def resume_interrupted(self) -> list[str]:
@@ -386,12 +388,14 @@ class LearnerHandler:
                 # (which would switch every other run of the process too).
                 values["matmul_precision"] = self.matmul_precision
                 cfg = TrainConfig(**values)
+                algo_config = cfg.algo_config()
             except Exception as exc:  # a registry row from an incompatible version
                 self.registry.set_state(run.run_id, RunState.FAILED, f"cannot resume: {exc}")
                 continue
             with self._lock:
                 resume_step = max(run.last_checkpoint_step, 0)  # where the trainer picks up
-                self._launch(run, cfg, cfg.dataset, run.spec.evaluate_in_learner, resume_step=resume_step)
+                job = self._job(run.run_id, cfg, algo_config, cfg.dataset, run.spec.evaluate_in_learner)
+                self._launch(run, job, resume_step=resume_step)
             resumed.append(run.run_id)
             log.info("resuming run %s from step %d", run.run_id, run.last_checkpoint_step)
             if trained_with != self.matmul_precision:
@@ -403,9 +407,20 @@ class LearnerHandler:
                 )
         return resumed
 
-    def _launch(
-        self, run: RunInfo, cfg: Any, dataset_source: str, evaluate: bool, resume_step: int | None = None
-    ) -> None:
+    def _job(
+        self, run_id: str, cfg: TrainConfig, algo_config: AlgoConfig, dataset_source: str, evaluate: bool
+    ) -> TrainJob:
+        return TrainJob(
+            train_config=cfg,
+            algo_config=algo_config,
+            dataset_source=dataset_source,
+            data_dir=self.data_dir,
+            make_missing_datasets=self.make_missing_datasets,
+            run_dir=self.run_dir(run_id),
+            evaluate=evaluate,
+        )
+
+    def _launch(self, run: RunInfo, job: TrainJob, resume_step: int | None = None) -> None:
         active = _ActiveRun(run.run_id, self.watcher_queue)
         self._active[run.run_id] = active
         if resume_step is not None:
@@ -417,7 +432,7 @@ class LearnerHandler:
         active.reported_step = run.step
         active.thread = threading.Thread(
             target=self._train,
-            args=(active, cfg, dataset_source, evaluate),
+            args=(active, job),
             name=f"a2pr-train-{run.run_id}",
             daemon=True,
         )
@@ -425,17 +440,17 @@ class LearnerHandler:
         if self.metrics is not None:
             self.metrics.active_runs.inc()
 
-    def _train(self, active: _ActiveRun, cfg: Any, dataset_source: str, evaluate: bool) -> None:
+    def _train(self, active: _ActiveRun, job: TrainJob) -> None:
         """The run's thread: trains here, or supervises the run's process (``run_processes``)."""
         torch.set_num_threads(1)
         run_id = active.run_id
         state, error = RunState.FAILED, ""
         try:
             if self.run_processes:
-                final_step = self._train_in_process(active, cfg, dataset_source, evaluate)
+                final_step = self._train_in_process(active, job)
             else:
-                final_step = self._train_in_thread(active, cfg, dataset_source, evaluate)
-            if final_step >= cfg.steps:
+                final_step = self._train_in_thread(active, job)
+            if final_step >= job.train_config.steps:
                 state = RunState.COMPLETED
             elif active.stop_requested:  # asked to stop: stays stopped, even when the learner shuts down
                 state = RunState.STOPPED
@@ -474,45 +489,23 @@ class LearnerHandler:
                     if self._telemetry.get(run_id) is not None:
                         self._telemetry[run_id].last_used = time.monotonic()
 
-    def _train_in_thread(self, active: _ActiveRun, cfg: Any, dataset_source: str, evaluate: bool) -> int:
-        dataset = load_dataset(
-            dataset_source,
-            data_dir=self.data_dir,
-            env_id=parse_task(cfg.task).env_id,
-            make_missing=self.make_missing_datasets,
-            size=cfg.dataset_size or None,
-        )
-        if active.stop_event.is_set():
-            return -1
-        self._set_running(active)
-        trainer_factory = self._trainer_factory or Trainer
-        trainer = trainer_factory(
-            cfg,
-            dataset,
-            self.run_dir(active.run_id),
-            callbacks=[_RunCallbacks(self, active, cfg.steps)],
-            evaluate=evaluate,
-        )
+    def _train_in_thread(self, active: _ActiveRun, job: TrainJob) -> int:
         # A stop asked for (not a shutdown) evaluates its checkpoint in process, as a last step's.
-        on_stop = {"evaluate_on_stop": lambda: active.stop_requested} if evaluate else {}
-        return int(trainer.run(stop_event=active.stop_event, **on_stop).final_step)
+        return train_job(
+            job,
+            [_RunCallbacks(self, active, job.train_config.steps)],
+            active.stop_event,
+            on_running=lambda: self._set_running(active),
+            evaluate_on_stop=lambda: active.stop_requested,
+            trainer_factory=self._trainer_factory,
+        )
 
-    def _train_in_process(self, active: _ActiveRun, cfg: Any, dataset_source: str, evaluate: bool) -> int:
+    def _train_in_process(self, active: _ActiveRun, job: TrainJob) -> int:
         """Start the run's process and relay its messages to the registry, telemetry and
         streams until it ends (services/learner/run_process.py)."""
-        job = RunJob(
-            cfg,
-            dataset_source,
-            str(self.data_dir),
-            parse_task(cfg.task).env_id,
-            self.make_missing_datasets,
-            str(self.run_dir(active.run_id)),
-            evaluate,
-            os.getpid(),
-        )
-        active.process = RunProcess(job)
+        active.process = RunProcess(job, os.getpid())
         log.info("run %s trains in process %d", active.run_id, active.process.pid)
-        callbacks = _RunCallbacks(self, active, cfg.steps)
+        callbacks = _RunCallbacks(self, active, job.train_config.steps)
 
         def relay(message: tuple[Any, ...]) -> None:
             kind = message[0]
@@ -525,7 +518,7 @@ class LearnerHandler:
             elif kind == "eval":
                 callbacks.on_eval(int(message[1]), message[2])
 
-        return active.process.supervise(relay, active.stop_event.is_set, lambda: active.stop_requested)
+        return int(active.process.supervise(relay, active.stop_event.is_set, lambda: active.stop_requested))
 
     def _set_running(self, active: _ActiveRun) -> None:
         """PENDING -> RUNNING, unless StopTraining came first (the run stays STOPPING)."""

@@ -2,10 +2,11 @@
 
 The learner process serves; each run trains in a child started with multiprocessing's
 *spawn* context (a fresh interpreter: no copy of the learner's gRPC threads or locks). The
-child loads the dataset, builds the core ``Trainer`` and trains in the run's directory, where
-it writes what it always wrote (checkpoints, ``metrics.jsonl``, ``evals.jsonl``,
-``config.json``). Everything else stays with the learner, the one writer of the registry and
-the telemetry sinks, which it feeds from the child's messages on a one-way pipe:
+child trains the run's ``TrainJob`` with ``train_job`` (``train_job.py``, the same function a
+run thread calls) in the run's directory, where it writes what it always wrote (checkpoints,
+``metrics.jsonl``, ``evals.jsonl``, ``config.json``). Everything else stays with the learner,
+the one writer of the registry and the telemetry sinks, which it feeds from the child's
+messages on a one-way pipe:
 
     ("running",)                  dataset loaded, trainer built
     ("metrics", step, {name: v})  every log_every steps
@@ -30,28 +31,15 @@ import os
 import signal
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
+from services.learner.train_job import TrainJob
+
 log = logging.getLogger(__name__)
 
 SPAWN = multiprocessing.get_context("spawn")
-
-
-@dataclass(frozen=True)
-class RunJob:
-    """What the child needs to train one run (picklable)."""
-
-    train_config: Any  # a2pr_core.config.TrainConfig (a frozen dataclass: pickles)
-    dataset_source: str
-    data_dir: str | None
-    env_id: str
-    make_missing_datasets: bool
-    out_dir: str
-    evaluate: bool
-    parent_pid: int = 0  # the learner: the child ends when it does
 
 
 def _die_with_parent(parent_pid: int) -> None:
@@ -86,22 +74,21 @@ def describe_exit(exitcode: int | None) -> str:
     return f"exited with status {exitcode}"
 
 
-def _child(job: RunJob, conn: Connection, stop: Any, final: Any) -> None:
-    """The run process: load, train, report; never raises (the parent reads the pipe)."""
-    _die_with_parent(job.parent_pid)
+def _child(job: TrainJob, parent_pid: int, conn: Connection, stop: Any, final: Any) -> None:
+    """The run process: train, report; never raises (the parent reads the pipe)."""
+    _die_with_parent(parent_pid)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the process group: the learner decides
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
         import torch
 
-        from a2pr_core.data import load_dataset
         from a2pr_core.precision import configure_matmul_precision
-        from a2pr_core.training import Trainer, TrainingCallbacksBase
+        from a2pr_core.training import TrainingCallbacksBase
+        from services.learner.train_job import train_job
 
         torch.set_num_threads(1)
-        cfg = job.train_config
-        configure_matmul_precision(cfg.matmul_precision)  # this process's runs: only this one
+        configure_matmul_precision(job.train_config.matmul_precision)  # this process's runs: only this one
 
         class PipeCallbacks(TrainingCallbacksBase):
             def on_metrics(self, step: int, metrics: dict[str, float]) -> None:
@@ -113,27 +100,21 @@ def _child(job: RunJob, conn: Connection, stop: Any, final: Any) -> None:
             def on_eval(self, step: int, report: Any) -> None:
                 conn.send(("eval", step, report))
 
-        dataset = load_dataset(
-            job.dataset_source,
-            data_dir=Path(job.data_dir) if job.data_dir else None,
-            env_id=job.env_id,
-            make_missing=job.make_missing_datasets,
-            size=cfg.dataset_size or None,
-        )
-        stop_flag = threading.Event()
+        stop_flag = threading.Event()  # the training loop polls a thread Event, set from the process one
 
         def watch_stop() -> None:
             stop.wait()
             stop_flag.set()
 
         threading.Thread(target=watch_stop, daemon=True, name="a2pr-run-stop").start()
-        if stop.is_set():
-            conn.send(("done", -1))
-            return
-        trainer = Trainer(cfg, dataset, Path(job.out_dir), callbacks=[PipeCallbacks()], evaluate=job.evaluate)
-        conn.send(("running",))
-        result = trainer.run(stop_event=stop_flag, evaluate_on_stop=final.is_set)
-        conn.send(("done", int(result.final_step)))
+        final_step = train_job(
+            job,
+            [PipeCallbacks()],
+            stop_flag,
+            on_running=lambda: conn.send(("running",)),
+            evaluate_on_stop=final.is_set,
+        )
+        conn.send(("done", final_step))
     except BaseException as exc:
         try:
             conn.send(("error", f"{type(exc).__name__}: {exc}"))
@@ -146,16 +127,17 @@ def _child(job: RunJob, conn: Connection, stop: Any, final: Any) -> None:
 class RunProcess:
     """The learner's side of one run process."""
 
-    def __init__(self, job: RunJob) -> None:
+    def __init__(self, job: TrainJob, parent_pid: int = 0) -> None:
+        """Start the run's process; ``parent_pid`` (the learner's): the child ends when it does."""
         self.job = job
         self._stop = SPAWN.Event()
         self._final = SPAWN.Event()  # evaluate the stop's checkpoint (StopTraining, not a shutdown)
         self._recv, send = SPAWN.Pipe(duplex=False)
         self.process = SPAWN.Process(
             target=_child,
-            args=(job, send, self._stop, self._final),
+            args=(job, parent_pid, send, self._stop, self._final),
             daemon=True,
-            name=f"a2pr-run-{Path(job.out_dir).name}",
+            name=f"a2pr-run-{job.run_dir.name}",
         )
         self.process.start()
         send.close()  # the child holds the only writer: EOF here means it is gone
