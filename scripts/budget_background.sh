@@ -8,8 +8,8 @@
 # resumes: a cell already in results/ is skipped, one in progress continues from its last
 # checkpoint.
 #
-#   scripts/budget_background.sh start [a2pr|baselines]  # both chains (or one), at the lowest CPU priority
-#   scripts/budget_background.sh stop [a2pr|baselines]   # SIGTERM: each cell in progress checkpoints where it is
+#   scripts/budget_background.sh start [a2pr|baselines|short]  # a2pr and baselines (or one), at the lowest CPU priority
+#   scripts/budget_background.sh stop [a2pr|baselines|short]   # SIGTERM: each cell in progress checkpoints where it is
 #   scripts/budget_background.sh status              # what runs, and each suite's progress
 #
 # Stopping one chain frees its core (for a test run, say) while the other goes on.
@@ -28,7 +28,11 @@ RUN="$A2PR suite run --profile budget --jobs 1"
 chains=(
   "a2pr 0 locomotion:a2pr maze-behind:a2pr"
   "baselines 1 mixed:iql maze-behind:td3bc locomotion:td3bc,iql locomotion:a2pr maze-behind:a2pr"
+  "short 0 locomotion:iql,td3bc maze-behind:td3bc"
 )
+# `start` alone starts these; `short` (core 0's alternative to `a2pr`: the baselines' cells,
+# 10-20 min each, in the other order) is for a session too short for an A2PR cell (1.5-2 h).
+default_chains="a2pr baselines"
 
 chain_pid() {  # the chain's process group leader, if it is alive
   local pid
@@ -38,7 +42,7 @@ chain_pid() {  # the chain's process group leader, if it is alive
 }
 
 only="${2:-}"
-case "$only" in ""|a2pr|baselines) ;; *) echo "$0: no chain named '$only' (a2pr, baselines)" >&2; exit 2 ;; esac
+case "$only" in ""|a2pr|baselines|short) ;; *) echo "$0: no chain named '$only' (a2pr, baselines, short)" >&2; exit 2 ;; esac
 
 case "${1:-status}" in
   start)
@@ -46,6 +50,7 @@ case "${1:-status}" in
     for chain in "${chains[@]}"; do
       read -r name core steps <<< "$chain"
       [ -n "$only" ] && [ "$name" != "$only" ] && continue
+      [ -z "$only" ] && [[ " $default_chains " != *" $name "* ]] && continue
       if [ -n "$(chain_pid "$name")" ]; then
         echo "$name: already running (pid $(chain_pid "$name"))"
         continue
