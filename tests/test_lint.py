@@ -86,6 +86,6 @@ def test_shell_scripts_parse(script):
 def test_budget_background_refuses_an_unknown_chain_or_verb_before_starting_anything():
     script = REPO / "scripts" / "budget_background.sh"
     bad_chain = subprocess.run([str(script), "stop", "locomotion"], capture_output=True, text=True)
-    assert bad_chain.returncode == 2 and "no chain named 'locomotion' (a2pr, baselines)" in bad_chain.stderr
+    assert bad_chain.returncode == 2 and "no chain named 'locomotion' (a2pr, baselines, short)" in bad_chain.stderr
     bad_verb = subprocess.run([str(script), "restart"], capture_output=True, text=True)
     assert bad_verb.returncode == 2 and "usage:" in bad_verb.stderr
