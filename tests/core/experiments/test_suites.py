@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from a2pr_core.experiments import report
+from a2pr_core.experiments import report, report_claims, report_data, report_figures, report_tables
 from a2pr_core.experiments.runner import run_suite
 from a2pr_core.experiments.suites import PROFILES, SUITES, get_suite
 
@@ -32,7 +32,7 @@ def test_paper_profile_is_the_papers_protocol():
 
 
 def test_mean_se_and_table_by_hand():
-    m, se = report.mean_se([1.0, 2.0, 3.0])
+    m, se = report_data.mean_se([1.0, 2.0, 3.0])
     assert m == 2.0 and se == pytest.approx(1.0 / np.sqrt(3))
     recs = [
         {
@@ -46,7 +46,7 @@ def test_mean_se_and_table_by_hand():
         }
         for s, vals in enumerate([[0, 50] + [10] * 10, [0] + [20] * 10])
     ]
-    table = report.score_table(recs)
+    table = report_data.score_table(recs)
     # final 10 of each seed: ten 10s and ten 20s -> mean 15; best: mean of (50, 20)
     assert table[("t", "a")]["mean"] == pytest.approx(15.0)
     assert table[("t", "a")]["best"] == pytest.approx(35.0)
@@ -91,10 +91,10 @@ def test_tiny_maze_suite_runs_resumes_and_reports(tmp_path, monkeypatch, capsys)
     assert "| maze |" in text and "IQM" in text
     assert "| [`maze`](#maze--the-papers-multiple-target-maze-trajectory-figure) |" in text  # the summary table
     assert "| dataset | arm | episodes | reward 4 | reward 2 | reward 1 | no goal |" in text
-    shares = report.maze_goal_shares(report.load_results(results_root, suite, profile))
+    shares = report_data.maze_goal_shares(report_data.load_results(results_root, suite, profile))
     # 200 steps, logged at 200 only: the last 10% is one recording of eval_episodes episodes
     assert set(shares) == {"a2pr", "td3bc"} and all(v["episodes"] == 2 for v in shares.values())
-    assert all(sum(v[g] for g in report.MAZE_GOAL_LABELS) == pytest.approx(1.0) for v in shares.values())
+    assert all(sum(v[g] for g in report_data.MAZE_GOAL_LABELS) == pytest.approx(1.0) for v in shares.values())
     for fig in ("maze_curves.png", "maze_trajectories_maze.png", "maze_value.png", "maze_profiles.png"):
         assert (tmp_path / "docs" / "results" / fig).stat().st_size > 1000
         assert f"docs/results/{fig}" in text
@@ -191,12 +191,12 @@ def test_value_claim_reports_absolute_and_signed_errors():
             "value_abs_error_mean": float(np.mean(np.abs(errors[-10:]))),
         }
 
-    verdict, text = report.check_claim(get_suite("value"), [rec("a2pr", [-4.0, 2.0]), rec("td3bc", [5.0, 5.0])])
+    verdict, text = report_claims.check_claim(get_suite("value"), [rec("a2pr", [-4.0, 2.0]), rec("td3bc", [5.0, 5.0])])
     assert verdict == "holds"
     assert (
         "a2pr mean |Q - MC| 3.00 (mean Q - MC -1.00)" in text and "td3bc mean |Q - MC| 5.00 (mean Q - MC +5.00)" in text
     )
-    verdict, _ = report.check_claim(get_suite("value"), [rec("a2pr", [-9.0]), rec("td3bc", [5.0])])
+    verdict, _ = report_claims.check_claim(get_suite("value"), [rec("a2pr", [-9.0]), rec("td3bc", [5.0])])
     assert verdict == "fails"
 
 
@@ -218,10 +218,10 @@ def test_ablation_verdict_says_when_the_arms_are_within_noise():
         return _returns_record(arm, "t", scores, seed)
 
     close = [rec("a2pr", 0, [1.0, 5.0]), rec("without-epbl", 0, [1.0, 4.8])]
-    verdict, text = report.check_claim(get_suite("ablation"), close)
+    verdict, text = report_claims.check_claim(get_suite("ablation"), close)
     assert verdict == "holds" and "indistinguishable" in text
     apart = [rec("a2pr", 0, [9.0, 9.1]), rec("without-epbl", 0, [1.0, 1.1])]
-    verdict, text = report.check_claim(get_suite("ablation"), apart)
+    verdict, text = report_claims.check_claim(get_suite("ablation"), apart)
     assert verdict == "holds" and "indistinguishable" not in text
 
 
@@ -235,7 +235,7 @@ def test_paired_suites_report_both_arms_and_whether_they_differ(name, other):
         rec("a2pr", "far", [10.0, 10.2]),
         rec(other, "far", [1.0, 1.2]),
     ]
-    verdict, text = report.check_claim(get_suite(name), results)
+    verdict, text = report_claims.check_claim(get_suite(name), results)
     assert verdict == "reported"
     far, near = text.split("; ")  # tasks in sorted order
     assert near == f"near: a2pr 5.0 ± 1.0, {other} 5.5 ± 0.5 ({other} - a2pr = +0.5, within two standard errors)"
@@ -248,7 +248,7 @@ def test_a_verdict_names_the_arms_without_cells_instead_of_printing_nan():
 
     rec = _returns_record
 
-    verdict, text = report.check_claim(get_suite("mixed"), [rec("td3bc", "hopper-mixed", [7.0, 8.0])])
+    verdict, text = report_claims.check_claim(get_suite("mixed"), [rec("td3bc", "hopper-mixed", [7.0, 8.0])])
     assert verdict == "not decided yet" and "nan" not in text
     assert text == "hopper-mixed: A2PR no cells yet, TD3+BC 7.5, IQL no cells yet"
 
@@ -270,11 +270,11 @@ def test_a_claim_on_each_task_is_decided_by_one_failing_task_and_not_by_one_hold
         rec("td3bc", "hopper-mixed", [8.0]),
         rec("iql", "hopper-mixed", [9.0]),
     ]
-    got, text = report.check_claim(get_suite("mixed"), results, MIXED_TASKS)
+    got, text = report_claims.check_claim(get_suite("mixed"), results, MIXED_TASKS)
     assert got == verdict
     assert "walker2d-mixed: A2PR no cells yet, TD3+BC no cells yet, IQL no cells yet" in text
     full = [rec(arm, t, [30.0 if arm == "a2pr" else 8.0]) for t in MIXED_TASKS for arm in ("a2pr", "td3bc", "iql")]
-    assert report.check_claim(get_suite("mixed"), full, MIXED_TASKS)[0] == "holds"
+    assert report_claims.check_claim(get_suite("mixed"), full, MIXED_TASKS)[0] == "holds"
 
 
 @pytest.mark.parametrize(
@@ -287,16 +287,16 @@ def test_a_claim_on_each_task_is_decided_by_one_failing_task_and_not_by_one_hold
 )
 def test_the_maze_verdict_waits_for_a2pr_only_where_td3bc_holds_its_half(monkeypatch, shares, verdict, part):
     monkeypatch.setattr(
-        report, "maze_goal_shares", lambda results, task: {arm: {"reward 4": v} for arm, v in shares.items()}
+        report_claims, "maze_goal_shares", lambda results, task: {arm: {"reward 4": v} for arm, v in shares.items()}
     )
-    got, text = report.check_claim(get_suite("maze"), [_returns_record("td3bc", "maze", [1.0])])
+    got, text = report_claims.check_claim(get_suite("maze"), [_returns_record("td3bc", "maze", [1.0])])
     assert (got, text) == (verdict, f"reward-4 goal reached in the recorded episodes: {part}")
 
 
 def test_published_numbers_stand_beside_ours_under_the_same_names_only():
     """TD3+BC's own Table 1 gives hopper-medium 59.3 and A2PR's Table 2 gives it 100.79 (typed
     here from the papers, not read from paper_numbers.py); a task the tables lack gets no row."""
-    lines = report.paper_table(
+    lines = report_tables.paper_table(
         [
             _returns_record("td3bc", "hopper-medium", [40.0, 42.0]),
             _returns_record("a2pr", "hopper-medium", [50.0]),
@@ -306,7 +306,7 @@ def test_published_numbers_stand_beside_ours_under_the_same_names_only():
     rows = [line for line in lines if line.startswith("| hopper") or line.startswith("| maze")]
     assert len(rows) == 2 and rows[0].startswith("| hopper-medium | a2pr | 50.0 ± 0.0 (n=1) | 100.8 | Liu")
     assert rows[1].startswith("| hopper-medium | td3bc | 41.0 ± 1.0 (n=1) | 59.3 | Fujimoto")
-    assert report.paper_table([_returns_record("a2pr", "maze", [1.0])]) == []
+    assert report_tables.paper_table([_returns_record("a2pr", "maze", [1.0])]) == []
 
 
 def test_a_suite_without_published_numbers_says_so_and_what_compares(tmp_path):
@@ -333,10 +333,10 @@ def test_the_ledger_names_every_commit_that_trained_a_resumed_cell():
         "runs": [{"from_step": 0, "commit": "aaa"}, {"from_step": 80000, "commit": "bbb"}],
     }
     plain = {**_returns_record("td3bc", "maze", [1.0]), "steps": 100000, "core_hours": 0.2, "commit": "ccc"}
-    text = "\n".join(report.ledger_markdown([resumed, plain]))
+    text = "\n".join(report_tables.ledger_markdown([resumed, plain]))
     assert "| a2pr | maze | 0 | `aaa` from 0, `bbb` from 80,000 | 100000 | 1.00 |" in text
     assert "| td3bc | maze | 0 | `ccc` | 100000 | 0.20 |" in text
-    assert report.run_commits(resumed) == ["aaa", "bbb"] and report.run_commits(plain) == ["ccc"]
+    assert report_tables.run_commits(resumed) == ["aaa", "bbb"] and report_tables.run_commits(plain) == ["ccc"]
 
 
 def test_an_arm_keeps_its_colour_in_every_panel_and_the_legend_names_all_arms(tmp_path):
@@ -354,7 +354,7 @@ def test_an_arm_keeps_its_colour_in_every_panel_and_the_legend_names_all_arms(tm
     real_close = plt.close
     plt.close = lambda fig: captured.setdefault("fig", fig)  # keep the figure to look at
     try:
-        report.learning_curves(recs, tmp_path / "c.png", "t")
+        report_figures.learning_curves(recs, tmp_path / "c.png", "t")
     finally:
         plt.close = real_close
     first, second = captured["fig"].axes[:2]
@@ -363,8 +363,8 @@ def test_an_arm_keeps_its_colour_in_every_panel_and_the_legend_names_all_arms(tm
     }
     assert colour[first]["td3bc"] == colour[second]["td3bc"] != colour[second]["a2pr"]
     assert [t.get_text() for t in first.get_legend().get_texts()] == ["td3bc", "a2pr"]
-    named = {mcolors.to_hex(report.arm_color(a, [])) for a in report.ARM_COLORS}
-    others = [mcolors.to_hex(report.arm_color(a, ["a2pr", "x", "y"])) for a in ("x", "y")]
+    named = {mcolors.to_hex(report_figures.arm_color(a, [])) for a in report_figures.ARM_COLORS}
+    others = [mcolors.to_hex(report_figures.arm_color(a, ["a2pr", "x", "y"])) for a in ("x", "y")]
     assert len(set(others)) == 2 and not named & set(others)
 
 
@@ -375,7 +375,7 @@ def test_maze_start_actions_by_hand():
 
     obs = np.array([[4.0, 4.0, 0, 0], [4.1, 3.9, 0, 0], [1.0, 1.0, 0, 0]], dtype=np.float32)
     act = np.array([[1.0, 0.0], [0.0, -1.0], [-1.0, -1.0]], dtype=np.float32)
-    sa = report.maze_start_actions(SimpleNamespace(observations=obs, actions=act))  # type: ignore[arg-type]
+    sa = report_data.maze_start_actions(SimpleNamespace(observations=obs, actions=act))  # type: ignore[arg-type]
     assert sa["transitions"] == 2 and sa["mean_action"] == pytest.approx([0.5, -0.5])
     assert sa["length"] == pytest.approx(np.sqrt(0.5))
     assert sa["cos"] == pytest.approx([0.0, 2.5 / (np.sqrt(0.5) * np.sqrt(13)), -2.5 / (np.sqrt(0.5) * np.sqrt(13))])
@@ -470,13 +470,17 @@ def test_locomotion_claims_main_table_value_estimation_and_noisy_states(tmp_path
     assert "**Claim (noisy states)**" in text and "hopper-medium-replay: A2PR 20.0 vs TD3+BC 10.0" in text
     ours = "| hopper-medium-replay | 50.0 ± 0.0 (n=3) | 40.0 ± 0.0 (n=3) | 45.0 ± 0.0 (n=3) |"
     assert f"{ours} 101.54 ± 0.90 | 60.9 | 94.7 |" in text
-    side = dict(zip([n for n, _ in report.LOCOMOTION_SIDE_CLAIMS], report.side_verdicts(suite, profile, records())))
+    side = dict(
+        zip(
+            [n for n, _ in report_claims.LOCOMOTION_SIDE_CLAIMS], report_claims.side_verdicts(suite, profile, records())
+        )
+    )
     assert side["value estimation"][0] == side["noisy states"][0] == "holds"
     # A2PR under IQL on one task: the main table fails; a worse critic fails value estimation.
     _, verdict = report.suite_markdown(suite, profile, records(a2pr_clean=44.0), tmp_path / "f", "abc", "cmd", reps=20)
     assert verdict == "fails"
-    side = report.side_verdicts(suite, profile, records(a2pr_err=8.0, a2pr_noisy=5.0))
+    side = report_claims.side_verdicts(suite, profile, records(a2pr_err=8.0, a2pr_noisy=5.0))
     assert [v for v, _ in side] == ["fails", "fails"]
     # halfcheetah-medium missing: value estimation is not decided; noisy states fails on what is in.
-    partial = report.side_verdicts(suite, profile, records(a2pr_noisy=5.0, skip=("halfcheetah-medium",)))
+    partial = report_claims.side_verdicts(suite, profile, records(a2pr_noisy=5.0, skip=("halfcheetah-medium",)))
     assert partial[0][0] == "not decided yet (partial: 5/6 tasks)" and partial[1][0] == "fails (partial: 5/6 tasks)"

@@ -117,7 +117,7 @@ def test_maze_behind_puts_the_reward_4_goal_behind_the_data_mean_action(tmp_path
     from a2pr_core.envs.maze import BEHIND_START
     from a2pr_core.envs.registration import layout_start
     from a2pr_core.envs.tasks import make_env, parse_task
-    from a2pr_core.experiments.report import maze_start_actions
+    from a2pr_core.experiments.report_data import maze_start_actions
 
     spec = parse_task("maze-behind")
     assert spec.env_id == "a2pr/MultiTargetMazeBehind-v0" and layout_start(spec.env_id) == BEHIND_START == (2.5, 2.5)
