@@ -69,14 +69,14 @@ def test_concurrent_runs_over_the_limit_are_resource_exhausted(blocking_learner,
     the state was published, and a client that started a run on seeing STOPPED was refused;
     here that moment is half a second long."""
     handler = blocking_learner.handler
-    publish = handler._set_state
+    publish = handler.table.set_state
 
     def publish_then_linger(active, state, *rest):  # type: ignore[no-untyped-def]
         publish(active, state, *rest)
         if state is RunState.STOPPED:
             time.sleep(0.5)
 
-    monkeypatch.setattr(handler, "_set_state", publish_then_linger)
+    monkeypatch.setattr(handler.table, "set_state", publish_then_linger)
     stub = _stub(blocking_learner)
     first = stub.StartTraining(learner_pb2.StartTrainingRequest(spec=SPEC), timeout=30)
     with pytest.raises(grpc.RpcError) as err:

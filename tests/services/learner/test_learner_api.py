@@ -219,12 +219,12 @@ def test_watch_sends_every_result_of_a_report_while_an_evaluators_stream_closes(
     assert events and watcher.is_alive()
 
     handler = learner.handler
-    active = handler._active[run.run_id]
+    active = handler.table.active[run.run_id]
     add_evaluation = handler.registry.add_evaluation
 
     def add_then_a_stream_closes(run_id: str, result: EvalResult) -> bool:
         new = add_evaluation(run_id, result)
-        closing = threading.Thread(target=handler._settle, args=(active,))  # what a closing stream runs
+        closing = threading.Thread(target=handler.table.settle, args=(active,))  # what a closing stream runs
         closing.start()
         closing.join()
         return new
