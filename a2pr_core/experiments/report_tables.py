@@ -109,7 +109,7 @@ def start_action_markdown(datasets: dict[str, Dataset]) -> list[str]:
     lines = [
         "The dataset's mean action within 0.5 of the start, and its cosine with the direction to each "
         "goal (at the start, a policy fitted by mean squared error, as BC terms are, regresses to this "
-        "mean; `report.maze_start_actions`):",
+        "mean; `report_data.maze_start_actions`):",
         "",
         "| dataset | transitions | mean action | length | "
         + " | ".join(f"cos to {g}" for g in MAZE_GOAL_LABELS[:3])
