@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Tools the tests run (Debian packages): `prometheus` and `promtool`, Docker Compose v1's
 # `docker-compose` (it reads and checks compose files without a Docker engine), and `chromium`,
-# the headless browser tests/services/console drives through Playwright (Debian's build, never
+# the headless browser tests/services/learner/console drives through Playwright (Debian's build, never
 # `playwright install`). A no-op when they are on PATH; otherwise apt-get (needs root, as on CI).
 set -euo pipefail
 missing=()

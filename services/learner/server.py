@@ -20,7 +20,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from a2pr.v1 import learner_pb2, learner_pb2_grpc
 from a2pr_core.precision import configure_matmul_precision
-from services.console.server import WebServer
+from services.learner.console.server import WebServer
 from services.learner.handler import LearnerHandler
 from services.learner.health import LearnerHealth
 from services.learner.reflection import enable_reflection
@@ -137,7 +137,7 @@ def serve(
     Prometheus series; docs/reliability.md, "Series of finished runs").
     ``web_port`` (None: none; 0 picks one): the web port on ``host``, serving the Learner API over
     the Connect protocol through the same interceptors, stream caps and servicer as the gRPC port
-    (``services.learner.connect``) and the console (``services.console``); ``web_tls`` (cert, key,
+    (``services.learner.connect``) and the console (``services.learner.console``); ``web_tls`` (cert, key,
     client CA or None) makes it HTTPS; ``web_cors_origins``: other origins whose pages may call it.
     ``tensorboard_dir``: each run's training and evaluation scalars also go to TensorBoard event
     files under ``tensorboard_dir/RUN_ID`` (the ``tensorboard`` extra; ``tensorboard --logdir``).
@@ -244,9 +244,9 @@ def _start_web(
     tls: tuple[str, str, str | None] | None,
 ) -> WebServer:
     """The web port: the Connect API over the gRPC server's own handlers, and the console."""
-    from services.console.app import ConsoleApp
-    from services.console.schema import run_schema
     from services.learner.connect import GrpcBridge, connect_application
+    from services.learner.console.app import ConsoleApp
+    from services.learner.console.schema import run_schema
 
     bridge = GrpcBridge(servicer, interceptors)
     app = ConsoleApp(

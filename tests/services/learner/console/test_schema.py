@@ -7,7 +7,7 @@ import dataclasses
 
 from a2pr.v1 import telemetry_pb2
 from a2pr_core.config import ALGORITHMS, TrainConfig, config_to_dict, resolve_algo_config
-from services.console.schema import SPEC_NAMES, run_schema
+from services.learner.console.schema import SPEC_NAMES, run_schema
 
 
 def test_the_form_has_every_api_field_of_train_config_with_its_default_and_bounds() -> None:
