@@ -455,7 +455,9 @@ class TrainConfig(_Validated):
             raise ConfigError("task", str(exc).removeprefix("task: ")) from None
         if len(set(self.noise_sigmas)) != len(self.noise_sigmas):
             raise ConfigError("noise_sigmas", f"expected distinct values, got {list(self.noise_sigmas)}")
-        self.algo_config()  # validates overrides against the algorithm's fields
+        # Validates the overrides against the algorithm's fields, and keeps what it resolved:
+        # every later ``algo_config()`` of this config returns that one (frozen) object.
+        object.__setattr__(self, "_algo_config", resolve_algo_config(self.algo, self.task, self.overrides))
 
     @classmethod
     def api_fields(cls) -> list[dataclasses.Field]:
@@ -463,7 +465,10 @@ class TrainConfig(_Validated):
         return [f for f in dataclasses.fields(cls) if not f.metadata.get("process")]
 
     def algo_config(self) -> AlgoConfig:
-        return resolve_algo_config(self.algo, self.task, self.overrides)
+        """The algorithm's config: the task preset under ``overrides``, resolved once, when this
+        config was validated (``dataclasses.replace`` validates, hence resolves, anew)."""
+        resolved = self.__dict__.get("_algo_config")
+        return resolved if resolved is not None else resolve_algo_config(self.algo, self.task, self.overrides)
 
     @property
     def dataset_name(self) -> str:

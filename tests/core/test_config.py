@@ -45,6 +45,25 @@ def test_override_wins_over_the_preset():
     assert c.w2 == 3.0 and isinstance(c.w2, float) and c.variant == "paper" and c.gamma == 0.995
 
 
+def test_a_run_config_resolves_its_algorithm_config_once(monkeypatch):
+    """The typed algorithm config is resolved when the run's config is validated and handed
+    on as that object: asking again neither rebuilds it nor sees a later change to the presets."""
+    import pickle
+
+    from a2pr_core import config as config_module
+
+    calls = []
+    real = config_module.resolve_algo_config
+    monkeypatch.setattr(config_module, "resolve_algo_config", lambda *a: calls.append(a) or real(*a))
+    cfg = TrainConfig(task="hopper-medium", overrides={"w2": 0.4})
+    first = cfg.algo_config()
+    assert first is cfg.algo_config() and first.w2 == 0.4 and len(calls) == 1
+    again = pickle.loads(pickle.dumps(cfg))  # what a run process receives
+    assert again == cfg and again.algo_config() == first and len(calls) == 1
+    moved = dataclasses.replace(cfg, dataset="hopper-medium")  # a new config is validated anew
+    assert moved.algo_config() == first and len(calls) == 2
+
+
 def test_defaults_match_the_spec():
     c = A2PRConfig()
     assert (c.actor_lr, c.critic_lr, c.value_lr, c.vae_lr) == (3e-4, 3e-4, 3e-4, 1e-3)
