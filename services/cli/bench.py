@@ -16,7 +16,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from a2pr_core.precision import MATMUL_PRECISIONS
+from services.cli.options import (
+    add_data_dir,
+    add_dataset_seed,
+    add_dataset_size,
+    add_json_out,
+    add_rounds,
+    train_setting_arguments,
+)
 
 
 def _ints(text: str) -> list[int]:
@@ -63,20 +70,11 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         help="gradient steps/s, FLOPs, matmul utilization, memory, stacked seeds",
         description="Learner throughput on synthetic Hopper-shaped data (obs 11, act 3).",
     )
-    p.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:N")
-    p.add_argument(
-        "--threads",
-        type=int,
-        default=1,
-        help="torch intra-op threads (default: 1; above 1 sets OMP_WAIT_POLICY=ACTIVE, "
-        "see docs/performance.md 'Threads')",
-    )
-    p.add_argument(
-        "--matmul-precision",
-        default="highest",
-        choices=MATMUL_PRECISIONS,
-        help="float32 matmul precision of the learner and of the reference matmul (default: highest; "
-        "see docs/performance.md 'Reduced-precision matmuls')",
+    # The learner's process settings, as a2pr train defines them.
+    train_setting_arguments(
+        p,
+        ["device", "threads", "matmul_precision"],
+        notes={"matmul_precision": "Of the learner and of the reference matmul."},
     )
     p.add_argument("--seconds", type=float, default=5.0, help="measuring time per figure (default: 5)")
     p.add_argument(
@@ -87,9 +85,10 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--batch-sizes", type=_ints, default=[256, 1024], help="default: 256,1024")
     p.add_argument("--dataset-sizes", type=_ints, default=[100_000, 2_000_000], help="default: 100000,2000000")
+    # A count here (a2pr train --seeds lists the seeds).
     p.add_argument("--seeds", type=int, default=5, help="stacked seeds to compare with one seed (1: skip)")
     p.add_argument("--no-flop-counter", action="store_true", help="skip torch's FlopCounterMode cross-check")
-    p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    add_json_out(p)
     p.set_defaults(func=cmd_train)
 
 
@@ -130,9 +129,9 @@ def _add_data(sub: argparse._SubParsersAction) -> None:
         default=["hopper-random", "hopper-medium", "maze"],
         help="datasets (default: hopper-random,hopper-medium,maze; zoo-based ones need a trained zoo)",
     )
-    p.add_argument("--size", type=int, default=20_000, help="transitions per dataset (default: 20000)")
-    p.add_argument("--seed", type=int, default=0, help="generation seed (default: 0)")
-    p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    add_dataset_size(p, 20_000)  # not the D4RL sizes: a benchmark's figure in seconds
+    add_dataset_seed(p)
+    add_json_out(p)
     p.set_defaults(func=cmd_data)
 
 
@@ -152,17 +151,18 @@ def _add_zoo(sub: argparse._SubParsersAction) -> None:
         "process, same hyperparameters, after the warm-up (docs/datasets.md).",
     )
     p.add_argument("--env", default="hopper", help="default: hopper (Hopper-v5)")
+    # --steps: each benchmark's own unit (env steps here, updates for denormals).
     p.add_argument("--steps", type=int, default=2_000, help="timed learning steps per trainer (default: 2000)")
     p.add_argument("--learning-starts", type=int, default=1_000, help="random warm-up steps (default: 1000)")
     p.add_argument("--prime", type=int, default=200, help="untimed learning steps first (JIT; default: 200)")
-    p.add_argument("--rounds", type=int, default=1, help="repeat the trainers in turn (default: 1)")
+    add_rounds(p, 1, "the trainers")
     p.add_argument(
         "--trainers",
         type=_names,
         default=list(BENCH_TRAINERS),
         help=f"comma-separated, from {','.join(BENCH_TRAINERS)} (default: all; sbx if installed)",
     )
-    p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    add_json_out(p)
     p.set_defaults(func=cmd_zoo)
 
 
@@ -196,9 +196,9 @@ def _add_denormals(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("checkpoint", type=Path, help="a checkpoint file (RUN/checkpoints/step_N.a2pr)")
     p.add_argument("--steps", type=int, default=2000, help="updates per run (default: 2000)")
-    p.add_argument("--rounds", type=int, default=2, help="alternations of the two modes (default: 2)")
-    p.add_argument("--data-dir", type=Path, default=None, help="dataset directory")
-    p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    add_rounds(p, 2, "the two modes")
+    add_data_dir(p)
+    add_json_out(p)
     p.set_defaults(func=cmd_denormals)
 
 

@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 
+from services.cli.options import add_episodes, add_evaluator_actors, add_json_out, train_setting_arguments
+
 
 def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     """Add ``eval`` to ``a2pr bench``'s sub-commands (``services.cli.bench``)."""
@@ -40,9 +42,9 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--checkpoint", type=Path, default=None, help="checkpoint to roll out (default: an untrained A2PR agent)"
     )
-    p.add_argument("--episodes", type=int, default=64, help="episodes per measurement (default: 64)")
-    p.add_argument("--mc-states", type=int, default=32, help="Monte-Carlo start states (default: 32)")
-    p.add_argument("--actors", type=int, default=2, help="pool size for the multi-actor figure (default: 2)")
+    add_episodes(p, 64, per="measurement")
+    train_setting_arguments(p, ["mc_states"], defaults={"mc_states": 32})  # enough states to time
+    add_evaluator_actors(p, note="the pool of the multi-actor figure")
     p.add_argument("--raw-steps", type=int, default=20000, help="env steps of the raw MuJoCo measurement")
     p.add_argument(
         "--repeats", type=int, default=5, help="repeats; medians (raw MuJoCo: best) are reported (default: 5)"
@@ -50,7 +52,7 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-ray", action="store_true", help="skip the Ray pool figures")
     p.add_argument("--no-service", action="store_true", help="skip the learner-to-evaluator latency")
     p.add_argument("--service-steps", type=int, default=600, help="training steps of the latency run (default: 600)")
-    p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    add_json_out(p)
     p.set_defaults(func=cmd_bench_eval)
 
 

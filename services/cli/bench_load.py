@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from services.cli.options import add_json_out, add_run_threads, train_setting_arguments
+
 
 def add_load_parser(sub: argparse._SubParsersAction) -> None:
     """Add ``load`` to ``a2pr bench``'s sub-commands (``services.cli.bench``)."""
@@ -45,6 +47,7 @@ def add_load_parser(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--clients", type=int, default=8, help="GetRun/ListRuns/WatchRun client threads (default: 8)")
+    # Not a2pr up's --evaluators (Ray actors): threads that only receive checkpoints.
     p.add_argument("--evaluators", type=int, default=2, help="checkpoint-stream followers (default: 2)")
     p.add_argument(
         "--reads-per-second",
@@ -60,22 +63,21 @@ def add_load_parser(sub: argparse._SubParsersAction) -> None:
         help="load this running learner instead of starting one (it needs --dataset or the task's "
         "factory dataset; tokens and TLS from $A2PR_TOKEN_FILE, $A2PR_TLS_CA, ...)",
     )
-    p.add_argument(
-        "--run-threads",
-        action="store_true",
-        help="the started learner trains in its own threads (a2pr learner serve --run-threads), for comparison",
-    )
-    p.add_argument("--task", default="hopper-random", help="task of the training run (default: hopper-random)")
+    add_run_threads(p, note="the started learner, for comparison (a2pr learner serve --run-threads)")
+    # The training run's settings, as a2pr train defines them, with a small run's defaults.
+    train_setting_arguments(p, ["task"], defaults={"task": "hopper-random"})
     p.add_argument(
         "--dataset",
         default=None,
         help="dataset of the run (default: a generated Hopper dataset; with --target: the task's name)",
     )
+    # By hand: TrainConfig's --algo would refuse an unknown name at parse time (exit 2), where this
+    # command has always passed it on to the learner.
     p.add_argument("--algo", default="td3bc", help="algorithm of the training run (default: td3bc)")
     p.add_argument("--batch-size", type=int, default=256, help="training batch size (default: 256)")
-    p.add_argument("--checkpoint-every", type=int, default=200, help="checkpoint interval in steps (default: 200)")
+    train_setting_arguments(p, ["checkpoint_every"], defaults={"checkpoint_every": 200})
     p.add_argument("--transitions", type=int, default=2000, help="size of the generated Hopper dataset (default: 2000)")
-    p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    add_json_out(p)
     p.set_defaults(func=cmd_load)
 
 

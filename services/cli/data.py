@@ -9,7 +9,15 @@ import shlex
 import sys
 from pathlib import Path
 
-DATA_DIR_HELP = "dataset directory (default: $A2PR_DATA_DIR or ~/.cache/a2pr/datasets)"
+from services.cli.options import (
+    add_data_dir,
+    add_dataset_seed,
+    add_dataset_size,
+    add_json_flag,
+    add_no_progress,
+    add_png_out,
+)
+
 #: Where the compose stack's learner reads datasets (docker-compose.yml: learner --data-dir).
 COMPOSE_DATA_DIR = "/data/datasets"
 
@@ -20,11 +28,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     make = sub.add_parser("make", help="make dataset NAME (reused from the cache unless --force)")
     make.add_argument("name", help="e.g. hopper-medium-replay, walker2d-mixed, maze (see `a2pr data list`)")
-    make.add_argument("--size", type=int, default=None, help="transitions (default: the dataset's D4RL size)")
-    make.add_argument(
-        "--seed", type=int, default=0, help="generation seed; a name and seed give identical arrays (default: 0)"
-    )
+    add_dataset_size(make)
+    add_dataset_seed(make)
     make.add_argument("--force", action="store_true", help="regenerate even if cached")
+    # --format: the file format written (a2pr runs export --format: what a run's telemetry becomes).
     make.add_argument(
         "--format",
         dest="fmt",
@@ -32,28 +39,28 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default="hdf5",
         help="hdf5 (default): D4RL's layout; minari: a Minari dataset (needs a2pr[minari])",
     )
-    make.add_argument("--data-dir", type=Path, default=None, help=DATA_DIR_HELP)
-    make.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_data_dir(make)
+    add_no_progress(make)
     make.set_defaults(func=_make)
 
     ls = sub.add_parser("list", help="the datasets the factory can make, and which are cached")
-    ls.add_argument("--data-dir", type=Path, default=None, help=DATA_DIR_HELP)
+    add_data_dir(ls)
     ls.set_defaults(func=_list)
 
     info = sub.add_parser("info", help="keys, shapes and metadata of a dataset (name or path)")
     info.add_argument("name_or_path", help="a factory name (hopper-medium, maze, ...) or a dataset file")
-    info.add_argument("--size", type=int, default=None, help="the size it was made with (default: its D4RL size)")
-    info.add_argument("--seed", type=int, default=0, help="the seed it was made with (default: 0)")
-    info.add_argument("--data-dir", type=Path, default=None, help=DATA_DIR_HELP)
-    info.add_argument("--json", action="store_true", help="print the metadata as JSON")
+    add_dataset_size(info)  # the size and seed it was made with: they name the cached file
+    add_dataset_seed(info)
+    add_data_dir(info)
+    add_json_flag(info, "the metadata")
     info.set_defaults(func=_info)
 
     plot = sub.add_parser("plot", help="draw a dataset (only `maze` for now) to a PNG")
     plot.add_argument("name", choices=("maze",), help="the dataset to draw (made if missing)")
-    plot.add_argument("--out", type=Path, default=Path("maze.png"), help="PNG to write (default: maze.png)")
-    plot.add_argument("--size", type=int, default=None, help="transitions (default: its D4RL size)")
-    plot.add_argument("--seed", type=int, default=0, help="generation seed (default: 0)")
-    plot.add_argument("--data-dir", type=Path, default=None, help=DATA_DIR_HELP)
+    add_png_out(plot, "maze.png")
+    add_dataset_size(plot)
+    add_dataset_seed(plot)
+    add_data_dir(plot)
     plot.set_defaults(func=_plot)
 
     push = sub.add_parser(
@@ -66,11 +73,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     push.add_argument("file", type=Path, help="a D4RL-layout .hdf5/.h5 or .npz file")
     push.add_argument("--name", default=None, help="its name in the data directory (default: the file's name)")
-    push.add_argument(
-        "--data-dir",
-        type=Path,
-        default=None,
-        help="copy into this local directory (a2pr learner serve --data-dir) instead of the compose stack",
+    # Another meaning on purpose: the target of the copy; without it, the compose stack's volume.
+    add_data_dir(
+        push, help="copy into this local directory (a2pr learner serve --data-dir) instead of the compose stack"
     )
     push.add_argument(
         "--compose-file",

@@ -3,12 +3,19 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import threading
-from pathlib import Path
 
-DEFAULT_METRICS_PORT = 9102
+from services.cli.options import (
+    DEFAULT_EVALUATOR_METRICS_PORT,
+    add_data_dir,
+    add_evaluator_actors,
+    add_learner_address,
+    add_metrics_port,
+    add_ray_address,
+)
+
+DEFAULT_METRICS_PORT = DEFAULT_EVALUATOR_METRICS_PORT  # the name this module has long exported
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -21,23 +28,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "gracefully: moves to the newest checkpoint, records the skipped ones, always evaluates the final "
         "one. SIGINT/SIGTERM stop it.",
     )
-    p.add_argument(
-        "--learner",
-        default=os.environ.get("A2PR_LEARNER", "127.0.0.1:50051"),
-        help="learner address HOST:PORT (default: $A2PR_LEARNER or 127.0.0.1:50051)",
-    )
-    p.add_argument(
-        "--ray-address",
-        default=None,
-        help="Ray cluster to join (e.g. 'auto' or HOST:6379); default: start a local one bound to 127.0.0.1",
-    )
-    p.add_argument("--actors", type=int, default=2, help="evaluator actors, one CPU each (default: 2)")
-    p.add_argument(
-        "--metrics-port",
-        type=int,
-        default=DEFAULT_METRICS_PORT,
-        help=f"Prometheus /metrics port (default: {DEFAULT_METRICS_PORT}; -1 disables; 0 picks one)",
-    )
+    add_learner_address(p)
+    add_ray_address(p)
+    add_evaluator_actors(p)
+    add_metrics_port(p, DEFAULT_METRICS_PORT)
     p.add_argument("--metrics-host", default="127.0.0.1", help="address of /metrics (default: 127.0.0.1)")
     p.add_argument(
         "--run",
@@ -47,10 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="RUN_ID",
         help="follow only this run (repeatable); default: every active run",
     )
-    p.add_argument(
-        "--data-dir",
-        type=Path,
-        default=None,
+    # Its own help: optional here, and what the evaluator does without it is the point.
+    add_data_dir(
+        p,
         help="datasets, for Monte-Carlo returns from dataset states (qpos/qvel); without it only "
         "initial states are used unless the learner's dataset path is readable here",
     )

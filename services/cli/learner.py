@@ -3,53 +3,40 @@
 from __future__ import annotations
 
 import argparse
-import os
 import signal
 import sys
 import threading
 from collections.abc import Callable
 from pathlib import Path
 
-from a2pr_core.precision import MATMUL_PRECISIONS
+from services.cli.options import (
+    DEFAULT_LEARNER_METRICS_PORT,
+    DEFAULT_LEARNER_PORT,
+    add_data_dir,
+    add_learner_root,
+    add_metrics_port,
+    add_run_threads,
+    default_learner_address,
+    default_learner_root,
+    train_setting_arguments,
+)
 from services.learner.streams import FINAL_RESULTS_WAIT_S
 
-DEFAULT_PORT = 50051
-DEFAULT_METRICS_PORT = 9101
+# The names this module has long exported (services.cli.runs, tests/deploy): defined in options.
+DEFAULT_PORT = DEFAULT_LEARNER_PORT
+DEFAULT_METRICS_PORT = DEFAULT_LEARNER_METRICS_PORT
+default_address = default_learner_address
+default_root = default_learner_root
 DEFAULT_WEB_PORT = 8051
-
-
-def default_root() -> Path:
-    """``$A2PR_LEARNER_ROOT`` if set, else ``./runs/learner``."""
-    return Path(os.environ.get("A2PR_LEARNER_ROOT", "runs/learner"))
-
-
-def default_address() -> str:
-    """``$A2PR_LEARNER`` if set, else ``127.0.0.1:50051``."""
-    return os.environ.get("A2PR_LEARNER", f"127.0.0.1:{DEFAULT_PORT}")
 
 
 def add_server_arguments(p: argparse.ArgumentParser) -> None:
     """The learner's options (shared with ``a2pr up``)."""
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default: 127.0.0.1)")
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"gRPC port (default: {DEFAULT_PORT}; 0 picks one)")
-    p.add_argument(
-        "--root",
-        type=Path,
-        default=None,
-        help="runs, registry and telemetry (default: $A2PR_LEARNER_ROOT or ./runs/learner)",
-    )
-    p.add_argument(
-        "--data-dir",
-        type=Path,
-        default=None,
-        help="datasets the learner may train on (default: $A2PR_DATA_DIR or ~/.cache/a2pr/datasets)",
-    )
-    p.add_argument(
-        "--metrics-port",
-        type=int,
-        default=DEFAULT_METRICS_PORT,
-        help=f"Prometheus /metrics port (default: {DEFAULT_METRICS_PORT}; -1 disables)",
-    )
+    add_learner_root(p)
+    add_data_dir(p, note="the datasets the learner may train on")
+    add_metrics_port(p, DEFAULT_METRICS_PORT)
     p.add_argument(
         "--web-port",
         type=int,
@@ -76,12 +63,7 @@ def add_server_arguments(p: argparse.ArgumentParser) -> None:
         help="also write each run's training and evaluation scalars as TensorBoard event files under "
         "DIR/RUN_ID (`tensorboard --logdir DIR`; needs the tensorboard extra; default: none)",
     )
-    p.add_argument(
-        "--run-threads",
-        action="store_true",
-        help="train runs in threads of the learner process instead of one process per run (faster to "
-        "start; serving then slows training, and a crash in a run takes the learner down)",
-    )
+    add_run_threads(p)
     p.add_argument(
         "--final-results-wait",
         type=float,
@@ -90,13 +72,11 @@ def add_server_arguments(p: argparse.ArgumentParser) -> None:
         help="how long after a run ends its WatchRun streams wait for the final checkpoint's results "
         "from the evaluator following it (default: %(default)g; docs/service.md)",
     )
-    p.add_argument("--device", default="cpu", help="torch device every run trains on: cpu (default), cuda, cuda:N")
-    p.add_argument(
-        "--matmul-precision",
-        default="highest",
-        choices=MATMUL_PRECISIONS,
-        help="float32 matmul precision of every run: highest (default, exact), high (TF32 on CUDA), "
-        "medium (also bfloat16 on CPUs with AMX); see docs/performance.md 'Reduced-precision matmuls'",
+    # TrainConfig's process settings, here for every run the learner trains (as a2pr train has them).
+    train_setting_arguments(
+        p,
+        ["device", "matmul_precision"],
+        notes={"device": "Every run trains on it.", "matmul_precision": "Of every run."},
     )
     from services.security.cli import add_server_security_arguments
     from services.security.connections import add_connection_arguments

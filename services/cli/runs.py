@@ -11,8 +11,14 @@ import time
 from pathlib import Path
 from typing import Any
 
-from services.cli.learner import default_address, default_root
-from services.cli.options import add_config_arguments, config_values
+from services.cli.options import (
+    add_config_arguments,
+    add_json_flag,
+    add_learner_client,
+    add_learner_root,
+    config_values,
+    default_learner_root,
+)
 
 
 def _api_fields() -> list:
@@ -249,7 +255,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     if args.format is None:
         print(f"a2pr runs export: --format: expected one of {', '.join(EXPORT_FORMATS)}", file=sys.stderr)
         return 2
-    root = args.root or default_root()
+    root = args.root or default_learner_root()
     run_dir = Path(root) / "runs" / args.run
     if "/" in args.run or ".." in args.run or not segment_paths(run_dir):
         print(f"a2pr runs export: no MCAP files for run {args.run!r} under {root}/runs", file=sys.stderr)
@@ -272,49 +278,39 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    def learner_option(p: argparse.ArgumentParser) -> None:
-        p.add_argument(
-            "--learner",
-            default=default_address(),
-            help="learner address HOST:PORT (default: $A2PR_LEARNER or 127.0.0.1:50051)",
-        )
-        from services.security.cli import add_client_security_arguments
-
-        add_client_security_arguments(p)  # --tls-ca, --token-file
-
     submit = sub.add_parser(
         "submit",
         help="start a training run on the learner (StartTraining)",
         description="Start a run on a learner; prints its id (and its progress with --watch).",
     )
-    learner_option(submit)
+    add_learner_client(submit)
     add_spec_arguments(submit)
     submit.add_argument("--watch", action="store_true", help="then watch it until it ends")
     submit.set_defaults(func=cmd_submit)
 
     watch = sub.add_parser("watch", help="live progress of a run: steps/s, latest score, value error")
-    learner_option(watch)
+    add_learner_client(watch)
     watch.add_argument("run", help="run id")
     watch.set_defaults(func=cmd_watch)
 
     runs = sub.add_parser("runs", help="list, show, stop and export the learner's runs")
     runs_sub = runs.add_subparsers(dest="runs_command", metavar="COMMAND")
     ls = runs_sub.add_parser("list", help="every run, newest first")
-    learner_option(ls)
-    ls.add_argument("--json", action="store_true", help="print the runs as JSON")
+    add_learner_client(ls)
+    add_json_flag(ls, "the runs")
     ls.set_defaults(func=cmd_list)
     show = runs_sub.add_parser("show", help="one run as JSON")
-    learner_option(show)
+    add_learner_client(show)
     show.add_argument("run", help="run id")
     show.set_defaults(func=cmd_show)
     evals = runs_sub.add_parser("evals", help="a run's recorded evaluation results, a table by step (ListEvaluations)")
-    learner_option(evals)
+    add_learner_client(evals)
     evals.add_argument("run", help="run id")
     evals.add_argument("--from-step", type=int, default=0, help="only checkpoints with step >= this")
-    evals.add_argument("--json", action="store_true", help="one JSON object per result, and the skipped steps")
+    add_json_flag(evals, "one object per result, then the skipped steps,")
     evals.set_defaults(func=cmd_evals)
     stop = runs_sub.add_parser("stop", help="stop a run after its current step (it checkpoints)")
-    learner_option(stop)
+    add_learner_client(stop)
     stop.add_argument("run", help="run id")
     stop.set_defaults(func=cmd_stop)
     export = runs_sub.add_parser(
@@ -333,9 +329,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     # The spelling of earlier releases (CSV was the only format): kept working, not shown.
     export.add_argument("--csv", dest="format", action="store_const", const="csv", help=argparse.SUPPRESS)
-    export.add_argument(
-        "--root", type=Path, default=None, help="learner root (default: $A2PR_LEARNER_ROOT or ./runs/learner)"
-    )
+    add_learner_root(export)
+    # --out: a CSV file or a TensorBoard log directory here, unlike the other commands' --out.
     export.add_argument(
         "--out",
         type=Path,

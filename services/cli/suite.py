@@ -10,6 +10,14 @@ import argparse
 import sys
 from pathlib import Path
 
+from services.cli.options import (
+    add_data_dir,
+    add_json_flag,
+    add_suite_profile,
+    add_suite_results,
+    add_suite_root,
+)
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -26,7 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="The compute ledger of a profile, computed from `a2pr bench train` and "
         "`a2pr bench eval` JSON files (the slowest of each rate counts).",
     )
-    plan.add_argument("--profile", default="budget", help="profile (default: budget)")
+    add_suite_profile(plan, "budget")
     plan.add_argument(
         "--rates",
         type=Path,
@@ -40,20 +48,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="also price what the profile leaves out (budget: each stage's units that did not fit)",
     )
-    plan.add_argument(
-        "--results",
-        type=Path,
-        default=Path("results"),
-        help="results tree whose finished cells the progress lines count (default: results/)",
+    add_suite_results(plan, note="the progress lines count its finished cells")
+    add_suite_root(
+        plan,
+        note="an unfinished cell with a checkpoint there is listed as in progress and only its remaining "
+        "steps are estimated",
     )
-    plan.add_argument(
-        "--root",
-        type=Path,
-        default=Path("suites"),
-        help="work tree of `a2pr suite run`: an unfinished cell with a checkpoint there is listed as in "
-        "progress and only its remaining steps are estimated (default: suites/)",
-    )
-    plan.add_argument("--json", action="store_true", help="print the ledger as JSON")
+    add_json_flag(plan, "the ledger")
     plan.set_defaults(func=cmd_plan)
     run = s.add_parser(
         "run",
@@ -66,31 +67,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument(
         "name", nargs="?", default=None, help="suite name (a2pr suite list); default: the profile's suites in order"
     )
-    run.add_argument(
-        "--profile",
-        default="quick",
-        help="quick (about an hour each here), budget (<= 30 core-hours in all, `a2pr suite plan`) "
-        "or paper (1M steps, 5 seeds)",
-    )
-    run.add_argument(
-        "--root",
-        type=Path,
-        default=Path("suites"),
-        help="work tree: run directories and checkpoints (default: suites/)",
-    )
-    run.add_argument(
-        "--results",
-        type=Path,
-        default=Path("results"),
-        help="results tree: finished cells' small outputs; a cell there is skipped (default: results/)",
-    )
+    add_suite_profile(run, "quick")
+    add_suite_root(run)
+    add_suite_results(run, note="a cell there is skipped")
     run.add_argument(
         "--git-commit",
         action="store_true",
         help="git-commit each cell's results folder as soon as it is published (that path only)",
     )
-    run.add_argument("--data-dir", type=Path, default=None, help="dataset directory")
+    add_data_dir(run)
     run.add_argument("--jobs", type=int, default=1, help="parallel processes, one torch thread each (default 1)")
+    # --seeds and --steps narrow the profile's grid (a2pr train --seeds trains several seeds at once).
     run.add_argument("--seeds", default=None, help="only these seeds, e.g. 0,1")
     run.add_argument(
         "--arms",
@@ -118,19 +105,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         "does not have yet, that folder alone, with a message naming the cell, the commit(s) that "
         "trained it and its compute. Other staged or changed files are left as they are.",
     )
-    com.add_argument("--profile", default="budget", help="profile (default: budget)")
-    com.add_argument("--results", type=Path, default=Path("results"), help="results tree (default: results/)")
+    add_suite_profile(com, "budget")
+    add_suite_results(com)
     com.add_argument("--dry-run", action="store_true", help="print the commit messages, commit nothing")
     com.set_defaults(func=cmd_commit)
     rep = s.add_parser("report", help="write RESULTS.md and figures under docs/results/")
-    rep.add_argument("--profile", default="quick", help="quick, budget or paper (default: quick)")
-    rep.add_argument("--results", type=Path, default=Path("results"), help="results tree to read (default: results/)")
-    rep.add_argument(
-        "--data-dir",
-        type=Path,
-        default=None,
-        help="dataset directory (the maze figures draw the datasets; missing ones are made)",
-    )
+    add_suite_profile(rep, "quick")
+    add_suite_results(rep, note="what the report reads")
+    add_data_dir(rep, note="the maze figures draw the datasets; missing ones are made")
+    # --out: the report's Markdown file here (the bench commands' --out is their JSON).
     rep.add_argument("--out", type=Path, default=Path("RESULTS.md"), help="the report (default: RESULTS.md)")
     rep.add_argument(
         "--figures", type=Path, default=Path("docs/results"), help="figure folder (default: docs/results/)"

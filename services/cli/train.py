@@ -11,7 +11,16 @@ from pathlib import Path
 from typing import Any
 
 from a2pr_core.config import ConfigError, TrainConfig
-from services.cli.options import add_config_arguments, config_values, parse_sigmas
+from services.cli.options import (
+    add_config_arguments,
+    add_data_dir,
+    add_episodes,
+    add_json_flag,
+    add_no_progress,
+    config_values,
+    parse_sigmas,
+    train_setting_arguments,
+)
 
 
 def _seed_list(text: str) -> list[int]:
@@ -33,12 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     # Every run setting from TrainConfig (name, type, choices, bounds, default, help).
     add_config_arguments(p, dataclasses.fields(TrainConfig), config_cls=TrainConfig)
-    p.add_argument(
-        "--data-dir",
-        type=Path,
-        default=None,
-        help="dataset directory (default: $A2PR_DATA_DIR or ~/.cache/a2pr/datasets)",
-    )
+    add_data_dir(p)
     p.add_argument(
         "--seeds",
         type=_seed_list,
@@ -47,8 +51,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="train these seeds together in one process (stacked parameters); seed N "
         "writes to <out>-sN (default out: runs/<algo>-<task>)",
     )
+    # --seeds (a list of run seeds) and --out (the run directory) mean what they do for a run here.
     p.add_argument("--out", type=Path, default=None, help="output directory (default: runs/<algo>-<task>-s<seed>)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_no_progress(p)
     p.set_defaults(func=cmd_train)
 
     e = sub.add_parser(
@@ -57,21 +62,20 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Evaluate a checkpoint file on its task's environment.",
     )
     e.add_argument("checkpoint", type=Path, help="a checkpoint file (OUT/checkpoints/step_XXXXXXXX.a2pr)")
-    e.add_argument("--episodes", type=int, default=10, help="deterministic episodes per evaluation (default: 10)")
+    add_episodes(e, 10, per="evaluation")
+    # The evaluation's seed alone (TrainConfig's --seed seeds a whole run): the run's by default.
     e.add_argument("--seed", type=int, default=None, help="evaluation seed (default: the run's seed)")
-    e.add_argument("--mc-states", type=int, default=0, help="also estimate value error from N initial states")
-    e.add_argument(
-        "--noise-sigmas",
-        type=parse_sigmas,
-        default=[],
-        metavar="X,Y",
-        help="also evaluate with Gaussian noise of these std devs on the observations, one report per "
-        "sigma (default: none)",
+    # Run settings of TrainConfig the evaluation takes, as a2pr train defines them. Monte-Carlo
+    # values cost many rollouts: off here unless asked for (a run's default is TrainConfig's).
+    train_setting_arguments(
+        e,
+        ["mc_states", "noise_sigmas", "device"],
+        defaults={"mc_states": 0},
+        notes={"noise_sigmas": "One report per sigma.", "device": "The checkpoint's policy is loaded on it."},
     )
     # The spelling of earlier releases, one sigma: kept working, not shown.
     e.add_argument("--noise-sigma", dest="noise_sigmas", type=parse_sigmas, help=argparse.SUPPRESS)
-    e.add_argument("--device", default="cpu", help="torch device to load the policy on: cpu, cuda, cuda:N or mps")
-    e.add_argument("--json", action="store_true", help="print JSON")
+    add_json_flag(e, "the report")
     e.set_defaults(func=cmd_eval)
 
 

@@ -18,6 +18,12 @@ from typing import Any
 
 from services.cli import demo, prometheus_local
 from services.cli.learner import add_server_arguments, install_stop_signals, start_server
+from services.cli.options import (
+    DEFAULT_EVALUATOR_METRICS_PORT,
+    add_evaluator_actors,
+    add_metrics_port,
+    add_ray_address,
+)
 from services.cli.runs import add_spec_arguments, spec_from_args, watch_run
 
 log = logging.getLogger(__name__)
@@ -216,11 +222,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_spec_arguments(p, UP_DEFAULTS)
     prometheus_local.add_arguments(p)
     demo.add_arguments(p)
-    p.add_argument("--evaluators", type=int, default=2, help="Ray evaluator actors (default: 2)")
-    p.add_argument("--ray-address", default=None, help="an existing Ray cluster (default: start a local one)")
-    p.add_argument(
-        "--evaluator-metrics-port", type=int, default=9102, help="evaluator /metrics port (default: 9102; -1 off)"
-    )
+    # The evaluator's --actors and --metrics-port, renamed: up's own are the learner's.
+    add_evaluator_actors(p, flag="--evaluators")
+    add_ray_address(p)
+    add_metrics_port(p, DEFAULT_EVALUATOR_METRICS_PORT, flag="--evaluator-metrics-port", whose="evaluator /metrics")
     p.add_argument("--no-evaluator", action="store_true", help="no Ray evaluators (the run evaluates in the learner)")
     p.add_argument("--no-submit", action="store_true", help="only start the services")
     p.add_argument("--exit-when-done", action="store_true", help="stop everything when the run ends")

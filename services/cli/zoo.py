@@ -8,6 +8,15 @@ import shlex
 import sys
 from pathlib import Path
 
+from services.cli.options import (
+    add_data_dir,
+    add_dataset_size,
+    add_episodes,
+    add_json_flag,
+    add_no_progress,
+    add_png_out,
+)
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("zoo", help="behavior-policy zoo (SAC) for the D4RL-style datasets")
@@ -22,6 +31,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="lean (default): a2pr's SAC, deterministic, resumable bit for bit, whole replay "
         "kept; sb3: stable-baselines3's SAC (the first zoo)",
     )
+    # --steps, --out, --seed and --eval-episodes: the SAC run's (env steps, its run directory, ...).
     train.add_argument("--steps", type=int, default=None, help="total env steps (default: 1000000 lean, 150000 sb3)")
     train.add_argument("--resume", action="store_true", help="continue the saved run of ENV")
     train.add_argument(
@@ -38,7 +48,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--snapshot-every", type=int, default=5_000, help="env steps between saved and evaluated actors (default: 5000)"
     )
     train.add_argument("--eval-episodes", type=int, default=10, help="episodes of each snapshot's evaluation")
-    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_no_progress(train)
     train.set_defaults(func=_train)
 
     finalize = sub.add_parser("finalize", help="re-pick expert/medium from ENV's saved snapshots")
@@ -49,7 +59,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="the run to pick from (default: the lean run of ENV if any, else SB3's)",
     )
-    finalize.add_argument("--episodes", type=int, default=100, help="evaluation episodes per candidate")
+    add_episodes(finalize, 100, per="candidate")
     finalize.add_argument(
         "--candidates", type=int, default=3, help="snapshots re-evaluated for expert and for medium (default: 3)"
     )
@@ -74,9 +84,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=1_000_000,
         help="a run short of this is titled 'in progress' (default: 1000000)",
     )
-    curves.add_argument(
-        "--out", type=Path, default=Path("zoo_curves.png"), help="PNG to write (default: zoo_curves.png)"
-    )
+    add_png_out(curves, "zoo_curves.png")
     curves.set_defaults(func=_curves)
 
     rebuild = sub.add_parser(
@@ -88,18 +96,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     rebuild.add_argument("envs", nargs="*", help="default: every env with a shipped zoo")
     rebuild.add_argument("--record", action="store_true", help="write the digests to zoo/ENV/datasets.json")
-    rebuild.add_argument("--size", type=int, default=None, help="shrink every dataset (quick checks)")
-    rebuild.add_argument(
-        "--data-dir",
-        type=Path,
-        default=None,
-        help="dataset directory (default: $A2PR_DATA_DIR or ~/.cache/a2pr/datasets)",
-    )
-    rebuild.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_dataset_size(rebuild)  # smaller for quick checks
+    add_data_dir(rebuild)
+    add_no_progress(rebuild)
     rebuild.set_defaults(func=_rebuild)
 
     ls = sub.add_parser("list", help="the zoo's policies and their returns")
-    ls.add_argument("--json", action="store_true", help="print the table as JSON")
+    add_json_flag(ls, "the table")
     ls.set_defaults(func=_list)
     parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
 

@@ -1,6 +1,7 @@
 """The run-setting flags of ``a2pr train``, ``submit`` and ``up`` are generated from TrainConfig:
 one flag per field, with its choices, bounds, default and doc (for submit and up, the learner's
-``api_doc`` where a field has one)."""
+``api_doc`` where a field has one); a flag several commands share is defined once, in
+services.cli.options, and so has one default and one help."""
 
 from __future__ import annotations
 
@@ -62,3 +63,52 @@ def test_train_defaults_are_trainconfigs_and_submit_leaves_them_to_the_server() 
     assert spec.algorithm == "a2pr" and spec.steps == TrainConfig.steps and spec.eval_every == 0
     assert spec.dataset_size == 500 and dict(spec.overrides) == {"w2": 0.4}
     assert spec.mc_states is None and spec.seed is None  # absent from the request: TrainConfig's default applies
+
+
+def _every_flag() -> dict[str, dict[str, argparse.Action]]:
+    """option -> {command path: its action}, over every command and sub-command."""
+    out: dict[str, dict[str, argparse.Action]] = {}
+
+    def walk(p: argparse.ArgumentParser, path: str) -> None:
+        for a in p._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for name, sub in a.choices.items():
+                    walk(sub, f"{path} {name}")
+            for opt in a.option_strings:
+                out.setdefault(opt, {})[path] = a
+
+    walk(build_parser(), "a2pr")
+    return out
+
+
+@pytest.mark.parametrize(
+    "flag, commands",
+    [
+        ("--learner", {"submit", "watch", "runs list", "runs show", "runs evals", "runs stop", "evaluator"}),
+        ("--ray-address", {"up", "evaluator"}),
+        ("--no-progress", {"train", "data make", "zoo train", "zoo rebuild"}),
+        ("--tls-ca", {"submit", "watch", "runs list", "runs show", "runs evals", "runs stop"}),
+    ],
+)
+def test_a_shared_flag_has_one_definition(flag: str, commands: set[str]) -> None:
+    """services.cli.options defines it once: the same default and help wherever it appears."""
+    actions = {path.removeprefix("a2pr "): a for path, a in _every_flag()[flag].items()}
+    assert commands <= set(actions), set(actions)
+    assert len({(a.dest, repr(a.default), a.help) for a in actions.values()}) == 1, flag
+
+
+def test_run_settings_outside_a_run_are_trainconfigs() -> None:
+    """--device, --threads and --matmul-precision of eval, the learner and bench train are the
+    TrainConfig fields a2pr train has: same doc, default and choices."""
+    flags = _every_flag()
+    for flag, command in [
+        ("--device", "eval"),
+        ("--device", "learner serve"),
+        ("--device", "bench train"),
+        ("--threads", "bench train"),
+        ("--matmul-precision", "learner serve"),
+        ("--matmul-precision", "bench train"),
+    ]:
+        train, other = flags[flag]["a2pr train"], flags[flag][f"a2pr {command}"]
+        assert other.default == train.default and other.choices == train.choices, (flag, command)
+        assert other.help.split(". ")[0] == train.help.split(". ")[0], (flag, command)
