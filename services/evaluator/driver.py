@@ -17,6 +17,9 @@ arrived first, evaluates it on the pool and reports it (``ReportEvaluation``).
   learner itself records a result once per (run, step, kind, sigma).
 - Reconnects: a failed stream or call is retried with exponential backoff (0.5 s to 10 s);
   streams resume after the last step seen; unreported results wait and are sent again.
+
+What the driver knows of each followed run (``RunFollow``, its mailbox slot ``Waiting``, the
+plan of its checkpoints, its dataset states) is in ``services.evaluator.follow``.
 """
 
 from __future__ import annotations
@@ -26,21 +29,28 @@ import os
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Protocol
+from collections.abc import Callable, Sequence
+from typing import Any
 
 from a2pr_core.checkpoint import CheckpointError, read_checkpoint_meta
 from a2pr_core.config import TrainConfig
-from a2pr_core.evaluation import EvaluationPlan, evaluation_plan, is_scheduled
+from a2pr_core.evaluation import evaluation_plan, is_scheduled
 from services.evaluator.actors import NOISY, RETURNS, VALUE
+from services.evaluator.follow import (
+    LearnerAPI,
+    RunFollow,
+    Waiting,
+    grpc_code,
+    grpc_details,
+    load_dataset_states,
+    plan_from_meta,
+    plan_keys,
+)
 from services.evaluator.metrics import EvaluatorMetrics, sigma_label
 from services.evaluator.pool import EvalPlan, EvaluatorPool, init_ray
 from services.records import (
     CheckpointBlob,
     EvalKind,
-    EvalResult,
     RunInfo,
     RunState,
     eval_result_from_report,
@@ -54,89 +64,6 @@ BACKOFF_MIN_S = 0.5
 BACKOFF_MAX_S = 10.0
 # Results and skipped steps per ReportEvaluation call (the learner takes up to 1,000 results).
 REPORT_BATCH = 500
-
-
-class LearnerAPI(Protocol):
-    """What the driver needs of ``services.learner.client.LearnerClient``."""
-
-    def list(self, states: Sequence[RunState] = ..., page_size: int = ...) -> list[RunInfo]: ...
-
-    def watch(self, run_id: str, include_history: bool = ..., timeout: float | None = ...) -> Iterator[Any]: ...
-
-    def stream_checkpoints(
-        self,
-        run_id: str,
-        from_step: int = ...,
-        existing_only: bool = ...,
-        latest_only: bool = ...,
-        timeout: float | None = ...,
-    ) -> Iterator[CheckpointBlob]: ...
-
-    def report(
-        self, run_id: str, results: Sequence[EvalResult] = ..., skipped_steps: Sequence[int] = ..., evaluator: str = ...
-    ) -> tuple[int, int]: ...
-
-    def close(self) -> None: ...
-
-
-def _grpc_code(exc: BaseException) -> str:
-    code = getattr(exc, "code", None)
-    try:
-        return str(code().name) if callable(code) else ""
-    except Exception:
-        return ""
-
-
-def _grpc_details(exc: BaseException) -> object:
-    """A gRPC error's details, or the exception itself for any other error."""
-    details = getattr(exc, "details", None)
-    return details() if callable(details) else exc
-
-
-def plan_from_meta(meta: dict[str, Any], step: int) -> EvaluationPlan:
-    """The protocol's plan for the checkpoint at ``step``, from its resolved train config: the
-    core's ``evaluation_plan``, the one the learner's inline evaluation follows too."""
-    return evaluation_plan(meta.get("train_config", {}), step)
-
-
-def _keys(plan: EvaluationPlan) -> list[tuple[str, float]]:
-    """(kind name, sigma key) of each result ``plan`` asks for."""
-    return [(kind.value, sigma_key(kind, sigma)) for kind, sigma in plan.kinds()]
-
-
-@dataclass
-class Waiting:
-    """A checkpoint waiting in a run's mailbox."""
-
-    blob: CheckpointBlob
-    meta: dict[str, Any]
-    received_at: float
-
-
-@dataclass
-class RunFollow:
-    """What the driver knows of one followed run."""
-
-    run_id: str
-    algorithm: str = ""
-    task: str = ""
-    # (step, kind, sigma_key) the learner has recorded.
-    recorded: set[tuple[int, str, float]] = field(default_factory=set)
-    waiting: Waiting | None = None
-    next_step: int = 0
-    skipped: list[int] = field(default_factory=list)  # not yet reported
-    skipped_all: list[int] = field(default_factory=list)
-    evaluated: list[int] = field(default_factory=list)
-    unreported: list[tuple[EvalResult, float]] = field(default_factory=list)  # (result, written_at)
-    # (step, kind, sigma, seconds from checkpoint written to result reported), newest last.
-    latencies: list[tuple[int, str, float, float]] = field(default_factory=list)
-    thread: threading.Thread | None = None
-    stream_done: bool = False
-    dataset_states: Any = None  # (qpos, qvel) once loaded; False if unavailable
-
-    @property
-    def labels(self) -> tuple[str, str, str]:
-        return (self.run_id, self.algorithm, self.task)
 
 
 class EvaluatorDriver:
@@ -197,7 +124,7 @@ class EvaluatorDriver:
     @staticmethod
     def _expected_kinds(run: RunInfo) -> set[tuple[str, float]]:
         """(kind, sigma_key) the protocol asks of each checkpoint of ``run`` (from its config)."""
-        return set(_keys(evaluation_plan(run.train_config, run.last_checkpoint_step)))
+        return set(plan_keys(evaluation_plan(run.train_config, run.last_checkpoint_step)))
 
     def _needs_final(self, run: RunInfo) -> bool:
         if run.last_checkpoint_step < 0:
@@ -240,11 +167,11 @@ class EvaluatorDriver:
                 if r is not None:
                     out.add(r.key)
         except Exception as exc:  # DEADLINE_EXCEEDED ends the read; anything else: start empty
-            if _grpc_code(exc) != "DEADLINE_EXCEEDED":
+            if grpc_code(exc) != "DEADLINE_EXCEEDED":
                 log.warning(
                     "run %s: could not read recorded evaluations (%s); the learner drops duplicates",
                     run_id,
-                    _grpc_code(exc) or exc,
+                    grpc_code(exc) or exc,
                 )
         return out
 
@@ -266,13 +193,13 @@ class EvaluatorDriver:
             except Exception as exc:
                 if self.stop_event.is_set():
                     return
-                code = _grpc_code(exc)
+                code = grpc_code(exc)
                 if code in ("NOT_FOUND", "INVALID_ARGUMENT", "PERMISSION_DENIED"):
                     log.error(
                         "run %s: checkpoint stream refused (%s: %s); not following it",
                         follow.run_id,
                         code,
-                        _grpc_details(exc),
+                        grpc_details(exc),
                     )
                     follow.stream_done = True
                     return
@@ -345,45 +272,7 @@ class EvaluatorDriver:
             return follow, waiting
 
     def _dataset_states(self, follow: RunFollow, meta: dict[str, Any], step: int) -> dict[int, Any] | None:
-        cfg = meta.get("train_config", {})
-        plan = plan_from_meta(meta, step)
-        if not plan.mc_dataset_states:
-            return None
-        if follow.dataset_states is None:
-            follow.dataset_states = False
-            name = str(cfg.get("dataset") or "") or str(meta.get("task", ""))
-            from a2pr_core.data import load_dataset
-
-            data_dir = Path(self.data_dir) if self.data_dir is not None else None
-            # The learner's path, else the same file name under our --data-dir (another machine
-            # or container mounts the learner's datasets elsewhere).
-            candidates = [name] + ([str(data_dir / Path(name).name)] if data_dir is not None and name else [])
-            errors = []
-            for candidate in candidates:
-                try:
-                    data = load_dataset(candidate, data_dir=data_dir, make_missing=False)
-                except Exception as exc:
-                    errors.append(f"{candidate}: {exc}")
-                    continue
-                if data.qpos is not None and data.qvel is not None:
-                    follow.dataset_states = (data.qpos, data.qvel)
-                else:
-                    log.warning(
-                        "run %s: dataset %s has no qpos/qvel; value estimates use initial states only",
-                        follow.run_id,
-                        candidate,
-                    )
-                break
-            else:
-                log.warning(
-                    "run %s: dataset not available here (%s); value estimates use initial states only",
-                    follow.run_id,
-                    "; ".join(errors),
-                )
-        if not follow.dataset_states:
-            return None
-        qpos, qvel = follow.dataset_states
-        return {r: (qpos[r], qvel[r]) for r in plan.dataset_rows(len(qpos))}  # the rows the learner draws
+        return load_dataset_states(follow, meta, step, self.data_dir)
 
     def evaluate(self, follow: RunFollow, waiting: Waiting) -> None:
         """Evaluate one checkpoint's missing kinds and report them."""
@@ -464,7 +353,7 @@ class EvaluatorDriver:
                     follow.run_id, [r for r, _ in results], skipped_steps=skipped, evaluator=self.name
                 )
             except Exception as exc:
-                if _grpc_code(exc) in ("INVALID_ARGUMENT", "NOT_FOUND"):
+                if grpc_code(exc) in ("INVALID_ARGUMENT", "NOT_FOUND"):
                     # Retrying cannot help: drop the batch (a learner without the run, or a
                     # result it refuses), say so, and go on with the rest.
                     log.error(
@@ -472,8 +361,8 @@ class EvaluatorDriver:
                         follow.run_id,
                         len(results),
                         len(skipped),
-                        _grpc_code(exc),
-                        _grpc_details(exc),
+                        grpc_code(exc),
+                        grpc_details(exc),
                     )
                     self.metrics.errors.labels(*follow.labels).inc()
                     with self._cond:
@@ -485,7 +374,7 @@ class EvaluatorDriver:
                     "run %s: reporting %d results failed (%s); retrying in %.1f s",
                     follow.run_id,
                     len(results),
-                    _grpc_code(exc) or exc,
+                    grpc_code(exc) or exc,
                     self._report_backoff,
                 )
                 self._report_backoff = min(self._report_backoff * 2, BACKOFF_MAX_S)
@@ -520,7 +409,7 @@ class EvaluatorDriver:
             except Exception as exc:
                 self.metrics.reconnects.inc()
                 log.warning(
-                    "listing runs failed (%s); retrying in %.1f s", _grpc_code(exc) or exc, self._discover_backoff
+                    "listing runs failed (%s); retrying in %.1f s", grpc_code(exc) or exc, self._discover_backoff
                 )
                 self._discover_backoff = min(self._discover_backoff * 2, BACKOFF_MAX_S)
         self.flush()
