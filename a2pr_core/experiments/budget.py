@@ -114,7 +114,7 @@ def _limit(task: str) -> int:
 
 def cell_seconds(suite: Suite, cell: Cell, rates: Rates) -> dict[str, float]:
     """Estimated wall seconds of one cell on one thread: training and evaluation."""
-    from a2pr_core.experiments.runner import trajectory_steps
+    from a2pr_core.experiments.cell_records import trajectory_steps
 
     case = ALGO_CASES.get(cell.arm.algo)
     if case is None or case not in rates.train_steps_per_s:
@@ -217,7 +217,7 @@ def progress(
     pid of the process training it (None: stopped), and only its steps after the checkpoint
     count in the estimate."""
     from a2pr_core.checkpoint import list_checkpoints
-    from a2pr_core.experiments.runner import cell_dir, is_done, lock_holder, result_dir
+    from a2pr_core.experiments.results_tree import cell_dir, is_done, lock_holder, result_dir
 
     rows = []
     for name in list(suites) if suites is not None else profile_suites(profile):

@@ -83,7 +83,7 @@ def write_report(
     reps: int = 2000,
     data_dir: Path | None = None,
 ) -> Path:
-    """RESULTS.md and its figures from the results tree ``root`` alone (runner.result_dir)."""
+    """RESULTS.md and its figures from the results tree ``root`` alone (results_tree.result_dir)."""
     from a2pr_core.experiments.suites import profile_suites
 
     names = list(suites or profile_suites(profile))

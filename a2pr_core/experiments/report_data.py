@@ -28,7 +28,7 @@ if TYPE_CHECKING:
 
 def load_results(root: Path, suite: Suite, profile: Profile) -> list[dict[str, Any]]:
     """Every published cell of ``suite`` under the results tree ``root``
-    (``<profile>/<suite>/<arm>/<task>/seed_<n>/``, runner.result_dir)."""
+    (``<profile>/<suite>/<arm>/<task>/seed_<n>/``, results_tree.result_dir)."""
     base = Path(root) / profile.name / suite.name
     out = []
     for res in sorted(base.glob("*/*/seed_*/result.json")):

@@ -112,7 +112,7 @@ def finish(
     without them the curves stay empty and the verdict stands on the final rollouts alone."""
     from a2pr_core.checkpoint import list_checkpoints
     from a2pr_core.envs.maze import DEFAULT_GOAL_REWARDS
-    from a2pr_core.experiments.runner import maze_trajectories
+    from a2pr_core.experiments.cell_records import maze_trajectories
 
     print(f"\nwaiting for {len(run_ids)} runs to end and their final evaluations ...", flush=True)
     _wait(client, run_ids, stop, evaluating, timeout=args.final_eval_timeout)

@@ -191,14 +191,8 @@ def _run_one(args: argparse.Namespace, suite, profile) -> int:
     import threading
     from dataclasses import replace
 
-    from a2pr_core.experiments.runner import (
-        SuiteStopped,
-        commit_message,
-        git_commit_cell,
-        is_done,
-        result_dir,
-        run_suite,
-    )
+    from a2pr_core.experiments.results_tree import commit_message, git_commit_cell, is_done, result_dir
+    from a2pr_core.experiments.runner import SuiteStopped, run_suite
     from services.cli.learner import install_stop_signals
 
     if args.seeds:
@@ -270,7 +264,7 @@ def _run_one(args: argparse.Namespace, suite, profile) -> int:
 def cmd_commit(args: argparse.Namespace) -> int:
     import json
 
-    from a2pr_core.experiments.runner import commit_message, git_commit_cell, uncommitted_cells
+    from a2pr_core.experiments.results_tree import commit_message, git_commit_cell, uncommitted_cells
     from a2pr_core.experiments.suites import get_profile
 
     try:
@@ -295,7 +289,7 @@ def cmd_commit(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     from a2pr_core.experiments.report import write_report
-    from a2pr_core.experiments.runner import git_commit
+    from a2pr_core.experiments.results_tree import git_commit
     from a2pr_core.experiments.suites import get_profile
 
     profile = get_profile(args.profile)

@@ -14,16 +14,16 @@ from pathlib import Path
 import pytest
 
 from a2pr_core.experiments import budget
-from a2pr_core.experiments.runner import (
+from a2pr_core.experiments.cell_records import trajectory_steps
+from a2pr_core.experiments.results_tree import (
     cell_dir,
     cell_lock,
     git_commit_cell,
     publish_cell,
     result_dir,
-    run_suite,
     thin_lines,
-    trajectory_steps,
 )
+from a2pr_core.experiments.runner import run_suite
 from a2pr_core.experiments.suites import (
     BUDGET_STAGES,
     PROFILES,
@@ -308,7 +308,7 @@ def test_every_suite_command_in_the_docs_parses():
 
 
 def test_recorded_trajectories_keep_the_last_record_of_each_step(tmp_path):
-    from a2pr_core.experiments.runner import collect_trajectories
+    from a2pr_core.experiments.cell_records import collect_trajectories
 
     def rec(step: int, goal: str) -> str:
         return json.dumps({"step": step, "goals": [goal], "returns": [4.0], "trajectories": [[[4, 4], [1, 1]]]})
@@ -321,7 +321,7 @@ def test_recorded_trajectories_keep_the_last_record_of_each_step(tmp_path):
 
 
 def test_commit_is_marked_dirty_when_code_differs_from_it(tmp_path):
-    from a2pr_core.experiments.runner import git_commit
+    from a2pr_core.experiments.results_tree import git_commit
 
     (tmp_path / "a2pr_core").mkdir()
     (tmp_path / "a2pr_core" / "x.py").write_text("a = 1\n")
@@ -437,19 +437,19 @@ def test_cell_clock_adds_wall_and_cpu_time_over_resumes(tmp_path):
     (written before they were kept) has no CPU time rather than a short one."""
     import time
 
-    from a2pr_core.experiments.runner import _CellClock
+    from a2pr_core.experiments.cell_records import CellClock
 
-    clock = _CellClock(tmp_path)
+    clock = CellClock(tmp_path)
     t = time.process_time()
     while time.process_time() - t < 0.05:
         pass
     clock.on_metrics(100, {})
     first = json.loads((tmp_path / "elapsed.json").read_text())
     assert first["step"] == 100 and first["cpu_seconds"] >= 0.05 and first["seconds"] >= first["cpu_seconds"] * 0.5
-    resumed = _CellClock(tmp_path)
+    resumed = CellClock(tmp_path)
     assert resumed.cpu_seconds() >= first["cpu_seconds"] and resumed.seconds() >= first["seconds"]
     (tmp_path / "elapsed.json").write_text(json.dumps({"seconds": 12.0, "step": 100}))
-    old = _CellClock(tmp_path)
+    old = CellClock(tmp_path)
     assert old.cpu_seconds() is None and old.seconds() >= 12.0
     old.on_metrics(200, {})
     assert json.loads((tmp_path / "elapsed.json").read_text())["cpu_seconds"] is None
@@ -458,15 +458,15 @@ def test_cell_clock_adds_wall_and_cpu_time_over_resumes(tmp_path):
 def test_cell_clock_keeps_the_runs_whose_steps_were_kept(tmp_path):
     """A run that started at or after the next one's resume point trained nothing that was
     kept; time recorded before runs were kept reads as one run from step 0, commit unknown."""
-    from a2pr_core.experiments.runner import _CellClock
+    from a2pr_core.experiments.cell_records import CellClock
 
-    first = _CellClock(tmp_path)
+    first = CellClock(tmp_path)
     first.begin(0, "aaa")
     first.on_metrics(7000, {})
-    second = _CellClock(tmp_path)  # crashed at 7000, its last checkpoint at 5000
+    second = CellClock(tmp_path)  # crashed at 7000, its last checkpoint at 5000
     second.begin(5000, "bbb")
     assert second.runs == [{"from_step": 0, "commit": "aaa"}, {"from_step": 5000, "commit": "bbb"}]
-    third = _CellClock(tmp_path)  # that checkpoint was lost too: back to 0
+    third = CellClock(tmp_path)  # that checkpoint was lost too: back to 0
     third.begin(0, "ccc")
     assert third.runs == [{"from_step": 0, "commit": "ccc"}]
     assert json.loads((tmp_path / "elapsed.json").read_text())["runs"] == third.runs
@@ -474,13 +474,13 @@ def test_cell_clock_keeps_the_runs_whose_steps_were_kept(tmp_path):
     old = tmp_path / "old"
     old.mkdir()
     (old / "elapsed.json").write_text(json.dumps({"seconds": 10.0, "cpu_seconds": 9.0, "step": 81000}))
-    clock = _CellClock(old)
+    clock = CellClock(old)
     clock.begin(80000, "ddd")
     assert clock.runs == [{"from_step": 0, "commit": None}, {"from_step": 80000, "commit": "ddd"}]
 
     # a process stopped before its first log step left a checkpoint and no elapsed.json
     early = tmp_path / "early"
-    clock = _CellClock(early)
+    clock = CellClock(early)
     clock.begin(605, "eee")
     assert clock.runs == [{"from_step": 0, "commit": None}, {"from_step": 605, "commit": "eee"}]
     assert clock.cpu_seconds() is None  # the first run's CPU time was never written: none, not a part
@@ -489,7 +489,7 @@ def test_cell_clock_keeps_the_runs_whose_steps_were_kept(tmp_path):
 
 
 def test_commit_message_names_the_runs():
-    from a2pr_core.experiments.runner import commit_message
+    from a2pr_core.experiments.results_tree import commit_message
 
     base = {"profile": "budget", "suite": "maze", "arm": "a2pr", "task": "maze", "seed": 1, "core_hours": 1.234}
     assert commit_message({**base, "commit": "abc", "cpu_hours": 1.0}) == (

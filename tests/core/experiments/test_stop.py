@@ -19,7 +19,8 @@ import torch
 
 from a2pr_core.checkpoint import list_checkpoints, load_checkpoint
 from a2pr_core.experiments import budget
-from a2pr_core.experiments.runner import SuiteStopped, cell_dir, lock_holder, result_dir, run_suite
+from a2pr_core.experiments.results_tree import cell_dir, lock_holder, result_dir
+from a2pr_core.experiments.runner import SuiteStopped, run_suite
 from a2pr_core.experiments.suites import PROFILES, get_suite
 
 REPO = Path(__file__).resolve().parents[3]
@@ -87,7 +88,7 @@ def test_a_stopped_cell_checkpoints_where_it_stood_and_resumes_into_the_uninterr
 HOLD = """
 import sys, time
 from pathlib import Path
-from a2pr_core.experiments.runner import cell_lock
+from a2pr_core.experiments.results_tree import cell_lock
 with cell_lock(Path(sys.argv[1])):
     print("held", flush=True)
     time.sleep(600)

@@ -162,7 +162,8 @@ def test_stacked_seeds_write_the_cells_of_one_seed_at_a_time(tmp_path, monkeypat
     assert losses(tmp_path / "stacked", 0) != pytest.approx(losses(tmp_path / "stacked", 1), rel=1e-4)
     assert single[0]["seed"] == 0
     # A stacked unit one of whose seeds another run finished meanwhile trains the others only.
-    from a2pr_core.experiments.runner import cell_dir, result_dir, train_unit
+    from a2pr_core.experiments.results_tree import cell_dir, result_dir
+    from a2pr_core.experiments.runner import train_unit
 
     late, published = tmp_path / "late", tmp_path / "single-results"
     outs = [cell_dir(late, suite, profile, c) for c in cells]
