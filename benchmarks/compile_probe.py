@@ -28,8 +28,9 @@ from typing import Any
 import torch
 from torch.func import functional_call, grad_and_value
 
-from a2pr_core import bench, losses
+from a2pr_core import losses
 from a2pr_core.algos import build_algorithm
+from a2pr_core.bench import learner as bench
 from a2pr_core.config import resolve_algo_config
 from a2pr_core.threads import configure_threads
 from a2pr_core.torchutil import optimizer_step

@@ -6,7 +6,7 @@
    with float32 matmuls at full precision; every loss and every parameter must agree within
    ``--rtol`` (fp32 rounding of different kernels, far below what a wrong formula moves).
 2. Rates: steps/s of one seed and of ``--stacked`` seeds stacked in one process on the device
-   (``a2pr_core.bench.train_rate``/``stacked_rate``, a synthetic Hopper-shaped dataset).
+   (``a2pr_core.bench.learner.train_rate``/``stacked_rate``, a synthetic Hopper-shaped dataset).
 3. Cells: the paper profile's locomotion A2PR cells (1M steps, the paper's protocol) in the
    budget's priority order, trained on the device until the time left runs out. A cell that
    reaches its last step is reported finished; one cut by the deadline is reported with the step
@@ -47,7 +47,7 @@ def equivalence(device: str, steps: int, rtol: float, seed: int = 0) -> dict[str
     import torch
 
     from a2pr_core.algos import build_algorithm
-    from a2pr_core.bench import OBS_DIM, synthetic_dataset
+    from a2pr_core.bench.learner import OBS_DIM, synthetic_dataset
     from a2pr_core.config import resolve_algo_config
     from a2pr_core.data.dataset import Batch, ObservationNormalizer, TransitionBuffer
     from a2pr_core.precision import configure_matmul_precision
@@ -84,7 +84,7 @@ def equivalence(device: str, steps: int, rtol: float, seed: int = 0) -> dict[str
 def rates(device: str, stacked: int, seconds: float) -> dict[str, Any]:
     import torch
 
-    from a2pr_core.bench import make_buffer, stacked_rate, synthetic_dataset, train_rate
+    from a2pr_core.bench.learner import make_buffer, stacked_rate, synthetic_dataset, train_rate
 
     dev = torch.device(device)
     buf = make_buffer(synthetic_dataset(100_000), dev)

@@ -93,7 +93,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from a2pr_core.bench import CASES, bench_train
+    from a2pr_core.bench.learner import CASES, bench_train
 
     cases = args.cases or list(CASES)
     unknown = [c for c in cases if c not in CASES]
@@ -136,13 +136,13 @@ def _add_data(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_data(args: argparse.Namespace) -> int:
-    from a2pr_core.bench import bench_data
+    from a2pr_core.bench.learner import bench_data
 
     return _emit(bench_data(args.names, args.size, args.seed), args.out)
 
 
 def _add_zoo(sub: argparse._SubParsersAction) -> None:
-    from a2pr_core.data.factory.trainer_bench import BENCH_TRAINERS
+    from a2pr_core.bench.zoo_trainers import BENCH_TRAINERS
 
     p = sub.add_parser(
         "zoo",
@@ -167,7 +167,7 @@ def _add_zoo(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_zoo(args: argparse.Namespace) -> int:
-    from a2pr_core.data.factory.trainer_bench import bench_zoo
+    from a2pr_core.bench.zoo_trainers import bench_zoo
 
     try:
         result = bench_zoo(
@@ -203,7 +203,7 @@ def _add_denormals(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_denormals(args: argparse.Namespace) -> int:
-    from a2pr_core.bench import bench_denormals
+    from a2pr_core.bench.learner import bench_denormals
     from a2pr_core.threads import configure_threads
 
     if args.steps < 1 or args.rounds < 1:

@@ -139,7 +139,7 @@ def test_minari_dataset_written_by_datacollector(tmp_path, monkeypatch):
 
 
 def test_transition_buffer_rows_hold_each_transition_and_batches_are_its_fields():
-    from a2pr_core.bench import synthetic_dataset
+    from a2pr_core.bench.learner import synthetic_dataset
     from a2pr_core.data.dataset import ObservationNormalizer, TransitionBuffer
 
     ds = synthetic_dataset(300, 5, 2)

@@ -8,8 +8,8 @@ import json
 import pytest
 import torch
 
-from a2pr_core import bench
 from a2pr_core.algos import build_algorithm
+from a2pr_core.bench import learner as bench
 from a2pr_core.config import resolve_algo_config
 from a2pr_core.precision import configure_matmul_precision
 from services.cli.main import main

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from a2pr_core.algos import build_algorithm
-from a2pr_core.bench import synthetic_dataset
+from a2pr_core.bench.learner import synthetic_dataset
 from a2pr_core.checkpoint import checkpoint_bytes, list_checkpoints, load_checkpoint
 from a2pr_core.config import TrainConfig, resolve_algo_config
 from a2pr_core.data.dataset import ObservationNormalizer, TransitionBuffer

@@ -220,7 +220,8 @@ def _rss_bytes() -> int:
 def memory_probe(n: int, case: str, device: str) -> dict[str, int]:
     """Peak RSS of a fresh process holding an ``n``-transition dataset and stepping ``case`` 20
     times (the learner's footprint: the dataset as loaded, its device copy, the networks)."""
-    code = f"import json; from a2pr_core.bench import _probe; print(json.dumps(_probe({int(n)}, {case!r}, {device!r})))"
+    call = f"_probe({int(n)}, {case!r}, {device!r})"
+    code = f"import json; from a2pr_core.bench.learner import _probe; print(json.dumps({call}))"
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return json.loads(res.stdout.strip().splitlines()[-1])
 
