@@ -92,6 +92,11 @@ class EvaluationPlan:
     noise_sigmas: tuple[float, ...]  # > 0 only
     mc_states: int  # initial states (env seeds seed + 100 + i) for Monte-Carlo true Q
     mc_dataset_states: int  # dataset rows (restored from qpos/qvel) for Monte-Carlo true Q
+    every: int  # the run's eval_every: the schedule (``is_scheduled``)
+
+    def due(self, final: bool) -> bool:
+        """Whether the protocol evaluates this checkpoint at all: on the run's schedule, or the last."""
+        return is_scheduled(self.step, final, self.every)
 
     def kinds(self) -> list[tuple[EvalKind, float]]:
         """(kind, noise sigma) of every result this checkpoint's evaluation produces."""
@@ -133,6 +138,7 @@ def evaluation_plan(config: Any, step: int) -> EvaluationPlan:
         noise_sigmas=tuple(float(s) for s in get("noise_sigmas") if float(s) > 0),
         mc_states=int(get("mc_states")),
         mc_dataset_states=int(get("mc_dataset_states")),
+        every=int(get("eval_every")),
     )
 
 

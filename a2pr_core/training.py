@@ -35,7 +35,6 @@ from a2pr_core.evaluation import (
     EvalReport,
     evaluate_returns,
     evaluation_plan,
-    is_scheduled,
     monte_carlo_values,
     value_report,
 )
@@ -426,7 +425,7 @@ class SeedLoop:
                     if bar is not None:
                         bar.set_postfix(self._postfix(), refresh=False)
                 checkpoint = self.step % cfg.checkpoint_every == 0 or final
-                evaluate = is_scheduled(self.step, final, cfg.eval_every) and any(t.evaluate for t in self.trainers)
+                evaluate = evaluation_plan(cfg, self.step).due(final) and any(t.evaluate for t in self.trainers)
                 if checkpoint or evaluate:
                     self.steps.export()
                 if checkpoint:

@@ -33,8 +33,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from a2pr_core.checkpoint import CheckpointError, read_checkpoint_meta
-from a2pr_core.config import TrainConfig
-from a2pr_core.evaluation import evaluation_plan, is_scheduled
+from a2pr_core.evaluation import evaluation_plan
 from services.evaluator.actors import NOISY, RETURNS, VALUE
 from services.evaluator.follow import (
     LearnerAPI,
@@ -224,11 +223,11 @@ class EvaluatorDriver:
             return
         follow.algorithm = follow.algorithm or str(meta.get("algo", ""))
         follow.task = follow.task or str(meta.get("task", ""))
-        eval_every = int(meta.get("train_config", {}).get("eval_every", TrainConfig.eval_every))
+        # The schedule is the plan's, read from the checkpoint's train config as the learner reads its own.
         skipped = [
-            s for s in blob.skipped_steps if is_scheduled(s, False, eval_every) and not self._done(follow, s, meta)
+            s for s in blob.skipped_steps if plan_from_meta(meta, s).due(False) and not self._done(follow, s, meta)
         ]
-        if not is_scheduled(blob.step, blob.final, eval_every) or self._done(follow, blob.step, meta):
+        if not plan_from_meta(meta, blob.step).due(blob.final) or self._done(follow, blob.step, meta):
             self._note_skipped(follow, skipped)
             return
         with self._cond:

@@ -20,7 +20,7 @@ def test_the_plan_of_a_config_and_of_its_dict_are_one() -> None:
     plan = evaluation_plan(cfg, 300)
     assert plan == evaluation_plan(config_to_dict(cfg), 300)
     assert plan == EvaluationPlan(
-        step=300, seed=3, episodes=4, noise_sigmas=(0.1, 1.0), mc_states=2, mc_dataset_states=5
+        step=300, seed=3, episodes=4, noise_sigmas=(0.1, 1.0), mc_states=2, mc_dataset_states=5, every=5000
     )
     assert plan.kinds() == [
         (EvalKind.RETURNS, 0.0),
@@ -52,3 +52,12 @@ def test_dataset_rows_depend_on_seed_and_step_only() -> None:
 def test_schedule() -> None:
     assert [s for s in range(0, 25, 5) if is_scheduled(s, False, 10)] == [0, 10, 20]
     assert not is_scheduled(15, False, 0) and is_scheduled(15, True, 0)
+
+
+def test_the_plan_carries_the_schedule_both_the_learner_and_the_evaluators_follow() -> None:
+    cfg = TrainConfig(task="hopper-random", eval_every=10)
+    assert [s for s in range(0, 25, 5) if evaluation_plan(cfg, s).due(False)] == [0, 10, 20]
+    assert evaluation_plan(config_to_dict(cfg), 15).due(True)  # the last checkpoint, always
+    assert not evaluation_plan(TrainConfig(task="hopper-random", eval_every=0), 15).due(False)
+    # An older checkpoint's dict without the key: TrainConfig's default schedule.
+    assert evaluation_plan({}, TrainConfig.eval_every).due(False) and not evaluation_plan({}, 1).due(False)
