@@ -115,7 +115,7 @@ def _train(args: argparse.Namespace) -> int:
     import os
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from a2pr_core.data.factory import zoo
+    from a2pr_core.data.factory import zoo, zoo_training
 
     common = dict(
         resume=args.resume,
@@ -127,14 +127,14 @@ def _train(args: argparse.Namespace) -> int:
     )
     try:
         if args.trainer == "lean":
-            out = zoo.train_lean(
+            out = zoo_training.train_lean(
                 args.env, steps=args.steps or 1_000_000, run_dir=args.out, ship=not args.no_ship, **common
             )
             if args.no_ship:
                 print(f"run in {out}; ship it with `a2pr zoo finalize {args.env} --run-dir {out}`")
                 return 0
         else:
-            out = zoo.train(args.env, steps=args.steps or 150_000, **common)
+            out = zoo_training.train(args.env, steps=args.steps or 150_000, **common)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -144,10 +144,10 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _finalize(args: argparse.Namespace) -> int:
-    from a2pr_core.data.factory import zoo
+    from a2pr_core.data.factory import zoo, zoo_training
 
     try:
-        zoo.finalize(args.env, episodes=args.episodes, candidates=args.candidates, run_dir=args.run_dir)
+        zoo_training.finalize(args.env, episodes=args.episodes, candidates=args.candidates, run_dir=args.run_dir)
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -186,18 +186,18 @@ def _list(args: argparse.Namespace) -> int:
 
 
 def _curves(args: argparse.Namespace) -> int:
-    from a2pr_core.data.factory import zoo
+    from a2pr_core.data.factory import zoo_training
     from a2pr_core.data.factory.plot import plot_zoo_curves
 
     runs = {}
     for env in args.envs:
-        path = (args.runs_dir / env if args.runs_dir else zoo.lean_run_dir(env)) / "evals.json"
+        path = (args.runs_dir / env if args.runs_dir else zoo_training.lean_run_dir(env)) / "evals.json"
         if path.exists():
             runs[env] = json.loads(path.read_text())
     if not runs:
         print(f"error: no run of {args.envs} found (evals.json); train with `a2pr zoo train ENV`", file=sys.stderr)
         return 2
-    plot_zoo_curves(runs, args.out, targets=zoo.EXPERT_TARGETS, planned_steps=args.planned_steps)
+    plot_zoo_curves(runs, args.out, targets=zoo_training.EXPERT_TARGETS, planned_steps=args.planned_steps)
     for env, state in runs.items():
         last = max(state["snapshots"], key=lambda s: s["step"]) if state["snapshots"] else None
         if last:

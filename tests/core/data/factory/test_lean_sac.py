@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from a2pr_core.data.factory import catalog, pins, zoo
+from a2pr_core.data.factory import catalog, pins, zoo, zoo_training
 from a2pr_core.data.factory.lean_sac import (
     LeanSAC,
     LeanSACConfig,
@@ -134,12 +134,12 @@ def test_replay_is_rebuilt_bit_for_bit_from_actions_and_reset_seeds(tmp_path: Pa
 def test_train_lean_resumes_and_ships(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The zoo entry point: interrupted at 200 steps, resumed to 400, equal to a 400-step run."""
     kwargs = {"snapshot_every": 100, "eval_episodes": 2, "progress": False, "config": TINY}
-    first = zoo.train_lean("hopper", steps=200, run_dir=tmp_path / "a", ship=False, **kwargs)
+    first = zoo_training.train_lean("hopper", steps=200, run_dir=tmp_path / "a", ship=False, **kwargs)
     with pytest.raises(ValueError, match="--resume"):
-        zoo.train_lean("hopper", steps=400, run_dir=first, ship=False, **kwargs)
-    zoo.train_lean("hopper", steps=400, run_dir=first, resume=True, ship=False, **kwargs)
-    zoo.finalize("hopper", run_dir=first, out_root=tmp_path / "zoo", episodes=5)
-    zoo.train_lean("hopper", steps=400, run_dir=tmp_path / "b", ship=False, **kwargs)
+        zoo_training.train_lean("hopper", steps=400, run_dir=first, ship=False, **kwargs)
+    zoo_training.train_lean("hopper", steps=400, run_dir=first, resume=True, ship=False, **kwargs)
+    zoo_training.finalize("hopper", run_dir=first, out_root=tmp_path / "zoo", episodes=5)
+    zoo_training.train_lean("hopper", steps=400, run_dir=tmp_path / "b", ship=False, **kwargs)
     a = json.loads((tmp_path / "a" / "evals.json").read_text())
     b = json.loads((tmp_path / "b" / "evals.json").read_text())
     assert [s["step"] for s in a["snapshots"]] == [100, 200, 300, 400]
@@ -193,7 +193,7 @@ def test_a_run_trained_by_another_process_is_refused(tmp_path: Path) -> None:
     with open(run_dir / "run.lock", "a") as held:
         fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # what a training process holds
         with pytest.raises(ValueError, match="another process"):
-            zoo.train_lean(
+            zoo_training.train_lean(
                 "hopper",
                 steps=100,
                 snapshot_every=100,

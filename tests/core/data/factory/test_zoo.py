@@ -10,7 +10,7 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from a2pr_core.data.factory import zoo
+from a2pr_core.data.factory import zoo, zoo_training
 from a2pr_core.data.factory.collect import evaluate
 from a2pr_core.data.factory.policies import SACPolicy, UniformPolicy, load_sac_actor
 from a2pr_core.envs.tasks import make_env
@@ -99,11 +99,11 @@ def test_shipped_manifest_is_consistent(env: str) -> None:
 def test_train_resumes_and_ships_a_manifest(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A tiny real SAC run (about 20 s): interrupted at 1000 steps, resumed to 1500."""
     monkeypatch.setenv("A2PR_ZOO_WORK_DIR", str(tmp_path / "work"))
-    monkeypatch.setitem(zoo.SAC_HYPERPARAMETERS, "learning_starts", 300)
+    monkeypatch.setitem(zoo_training.SAC_HYPERPARAMETERS, "learning_starts", 300)
     out = tmp_path / "zoo"
     kwargs = dict(snapshot_every=500, progress=False, eval_episodes=2, out_root=out)
-    zoo.train("hopper", steps=1000, **kwargs)
-    zoo.train("hopper", steps=1500, resume=True, **kwargs)
+    zoo_training.train("hopper", steps=1000, **kwargs)
+    zoo_training.train("hopper", steps=1500, resume=True, **kwargs)
     m = zoo.load_manifest("hopper", out)
     assert [s["step"] for s in m["snapshots"]] == [500, 1000, 1500]
     assert m["commands"] == ["a2pr zoo train hopper --steps 1000", "a2pr zoo train hopper --steps 1500"]
@@ -123,7 +123,7 @@ def test_finalize_picks_medium_by_the_return_its_dataset_will_have(tmp_path: Pat
 
     def fake_eval(env_id, weights, step, episodes, *, sampled=False):  # type: ignore[no-untyped-def]
         calls.append((step, sampled))
-        return zoo._Scored(step, weights.name, (with_noise if sampled else deterministic)[step], 1.0)
+        return zoo_training._Scored(step, weights.name, (with_noise if sampled else deterministic)[step], 1.0)
 
     run = tmp_path / "run"
     (run / "snapshots").mkdir(parents=True)
@@ -142,8 +142,8 @@ def test_finalize_picks_medium_by_the_return_its_dataset_will_have(tmp_path: Pat
         "snapshots": snaps,
     }
     (run / "evals.json").write_text(json.dumps(state))
-    monkeypatch.setattr(zoo, "_eval100", fake_eval)
-    zoo.finalize("hopper", run_dir=run, out_root=tmp_path / "zoo", episodes=3, candidates=2)
+    monkeypatch.setattr(zoo_training, "_eval100", fake_eval)
+    zoo_training.finalize("hopper", run_dir=run, out_root=tmp_path / "zoo", episodes=3, candidates=2)
     m = zoo.load_manifest("hopper", tmp_path / "zoo")
     assert m["expert"]["step"] == 3000 and m["expert"]["sampled_return_mean"] == 900.0
     assert m["medium"]["target"] == 300.0
