@@ -15,6 +15,7 @@ from services.cli.options import (
     add_data_dir,
     add_learner_root,
     add_metrics_port,
+    add_ray_address,
     add_run_threads,
     default_learner_address,
     default_learner_root,
@@ -85,7 +86,8 @@ def add_server_arguments(p: argparse.ArgumentParser) -> None:
     add_connection_arguments(p)
 
 
-def start_server(args: argparse.Namespace):  # -> services.learner.server.LearnerServer
+def start_server(args: argparse.Namespace, ray_address: str | None = None):  # -> LearnerServer
+    """The learner ``args`` describe; ``ray_address``: its runs train in Ray actors on that cluster."""
     from services.learner.server import serve
     from services.security.cli import server_security
     from services.security.connections import connection_limits_from_args
@@ -112,6 +114,7 @@ def start_server(args: argparse.Namespace):  # -> services.learner.server.Learne
         web_cors_origins=getattr(args, "web_cors_origin", None) or (),
         web_tls=(tls_cert, tls_key, getattr(args, "tls_client_ca", None)) if tls_cert and tls_key else None,
         tensorboard_dir=args.tensorboard_dir,
+        ray_address=ray_address,
     )
 
 
@@ -147,7 +150,7 @@ def install_stop_signals(stop: threading.Event) -> Callable[[], None]:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     try:
-        server = start_server(args)
+        server = start_server(args, ray_address=args.ray_address)
     except (OSError, ValueError) as exc:  # ValueError: a refused TLS/token/bind setting
         print(f"a2pr learner: {exc}", file=sys.stderr)
         return 1
@@ -176,8 +179,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Serve the learner: StartTraining runs each train in their own process under --root "
         "(supervised: a run whose process dies becomes FAILED with the reason); "
         "checkpoints stream to evaluators; MCAP per run; Prometheus on --metrics-port. "
+        "With --ray-address each run trains in a Ray actor on that cluster instead (one CPU, a GPU with "
+        "--device cuda; --root must be storage every node shares, at the same path), started again from "
+        "its newest checkpoint when its node is lost; without it no Ray is started. "
         "SIGINT/SIGTERM stop it gracefully.",
     )
     add_server_arguments(serve)
+    add_ray_address(serve)
     serve.set_defaults(func=cmd_serve)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])

@@ -30,6 +30,7 @@ from a2pr_core.precision import check_matmul_precision
 from services.learner.errors import InvalidArgument, LearnerError, NotFound, ResourceExhausted, page_bounds
 from services.learner.evaluations import EvaluationRecords
 from services.learner.lifecycle import RunLifecycle
+from services.learner.ray_runs import RayPlacement
 from services.learner.registry import RunRegistry
 from services.learner.run_streams import OnEnd, RunStreams
 from services.learner.run_table import RunTable
@@ -82,6 +83,7 @@ class LearnerHandler:
         run_processes: bool = False,
         matmul_precision: str = "highest",
         tensorboard_dir: Path | None = None,
+        ray_placement: RayPlacement | None = None,
     ) -> None:
         if not (math.isfinite(final_results_wait_s) and final_results_wait_s >= 0):
             raise ValueError(f"final_results_wait_s: expected a finite number >= 0, got {final_results_wait_s!r}")
@@ -106,8 +108,9 @@ class LearnerHandler:
         )
         self.eval_records = EvaluationRecords(self.table, self.telemetry, max_steps)
         self.streams = RunStreams(self.table, metrics, max_streams, chunk_size, max_steps)
-        # Each run in its own process (services/learner/run_process.py); a trainer_factory
-        # (tests' stand-ins, not picklable) trains in a thread of this process as before.
+        # Each run in its own process (services/learner/run_process.py), or in a Ray actor on a
+        # cluster (services/learner/ray_runs.py); a trainer_factory (tests' stand-ins, not
+        # picklable) trains in a thread of this process as before.
         self.lifecycle = RunLifecycle(
             self.table,
             self.specs,
@@ -118,6 +121,7 @@ class LearnerHandler:
             watcher_queue,
             trainer_factory,
             run_processes and trainer_factory is None,
+            ray_placement if trainer_factory is None else None,
         )
 
     # ------------------------------------------------------------------ settings and paths

@@ -2,7 +2,9 @@
 
 Each run gets a thread. It trains there (``train_job``) or, with ``run_processes``, starts the
 run's process (``run_process.py``, which calls the same ``train_job``) and relays its
-messages. Either way the run's reports reach the registry, watchers and sinks through the
+messages, or, with a Ray placement, starts the run's Ray actor (``ray_runs.py``, the same
+``train_job`` again, started anew when its node is lost) and relays the messages it drains
+from it. Either way the run's reports reach the registry, watchers and sinks through the
 same ``RunCallbacks``, and its end is recorded the same way: COMPLETED, STOPPED, INTERRUPTED
 (a shutdown: resumed on restart) or FAILED with the reason.
 """
@@ -23,6 +25,7 @@ import torch
 from a2pr_core.config import AlgoConfig, TrainConfig, config_to_dict
 from services.learner.errors import MAX_PAGE_SIZE, ResourceExhausted
 from services.learner.evaluations import EvaluationRecords
+from services.learner.ray_runs import RayPlacement, RayRun
 from services.learner.registry import StorageError
 from services.learner.run_process import RunFailed, RunProcess
 from services.learner.run_table import ActiveRun, RunTable
@@ -49,6 +52,7 @@ class RunLifecycle:
         watcher_queue: int,
         trainer_factory: Callable[..., Any] | None,
         run_processes: bool,
+        ray_placement: RayPlacement | None = None,
     ) -> None:
         self.table = table
         self.specs = specs
@@ -59,6 +63,7 @@ class RunLifecycle:
         self.watcher_queue = watcher_queue
         self.trainer_factory = trainer_factory
         self.run_processes = run_processes
+        self.ray_placement = ray_placement  # runs train in Ray actors on its cluster (None: on this host)
         self.shutting_down = threading.Event()  # set first when the learner closes: refuses new runs
 
     def _job(
@@ -168,12 +173,14 @@ class RunLifecycle:
         torch.set_num_threads(1)
         state, error = RunState.FAILED, ""
         try:
-            if self.run_processes:
+            if self.ray_placement is not None:
+                final_step = self._train_on_ray(active, job, self.ray_placement)
+            elif self.run_processes:
                 final_step = self._train_in_process(active, job)
             else:
                 final_step = self._train_in_thread(active, job)
             state = self._final_state(active, final_step, job.train_config.steps)
-        except RunFailed as exc:  # the run's process reported an error, or died
+        except RunFailed as exc:  # the run's process (or actor) reported an error, or died
             log.error("run %s failed: %s", active.run_id, exc)
             state, error = RunState.FAILED, str(exc)
         except Exception as exc:
@@ -235,6 +242,20 @@ class RunLifecycle:
         streams until it ends (services/learner/run_process.py)."""
         active.process = RunProcess(job, os.getpid())
         log.info("run %s trains in process %d", active.run_id, active.process.pid)
+        relay = self._relay(active, job)
+        return int(active.process.supervise(relay, active.stop_event.is_set, lambda: active.stop_requested))
+
+    def _train_on_ray(self, active: ActiveRun, job: TrainJob, placement: RayPlacement) -> int:
+        """Train the run in a Ray actor on the cluster and relay the messages drained from it,
+        starting another actor when it dies (services/learner/ray_runs.py)."""
+        run = RayRun(job, placement, active.run_id)
+        active.process = run
+        return run.supervise(
+            self._relay(active, job), active.stop_event.is_set, lambda: active.stop_requested, self.table.poll_s
+        )
+
+    def _relay(self, active: ActiveRun, job: TrainJob) -> Callable[[tuple[Any, ...]], None]:
+        """A run process's (or actor's) message to the registry, telemetry and streams."""
         callbacks = self._callbacks(active, job)
 
         def relay(message: tuple[Any, ...]) -> None:
@@ -248,7 +269,7 @@ class RunLifecycle:
             elif kind == "eval":
                 callbacks.on_eval(int(message[1]), message[2])
 
-        return int(active.process.supervise(relay, active.stop_event.is_set, lambda: active.stop_requested))
+        return relay
 
     def _set_running(self, active: ActiveRun) -> None:
         """PENDING -> RUNNING, unless StopTraining came first (the run stays STOPPING)."""

@@ -23,6 +23,7 @@ from a2pr_core.precision import configure_matmul_precision
 from services.learner.console.server import WebServer
 from services.learner.handler import LearnerHandler
 from services.learner.health import LearnerHealth
+from services.learner.ray_runs import DEFAULT_MAX_RESTARTS, RayPlacement, connect_ray
 from services.learner.reflection import enable_reflection
 from services.learner.servicer import LearnerServicer
 from services.learner.streams import FINAL_RESULTS_WAIT_S
@@ -52,6 +53,7 @@ class LearnerServer:
     host: str
     port: int
     web_server: WebServer | None = None
+    ray_connected: bool = False  # serve() joined a Ray cluster for its runs: stop() leaves it
 
     @property
     def web_url(self) -> str | None:
@@ -83,6 +85,10 @@ class LearnerServer:
         notify.join(timeout=grace)
         if self.metrics_server is not None:
             self.metrics_server.close()
+        if self.ray_connected:
+            from services.learner.ray_runs import disconnect_ray
+
+            disconnect_ray()
 
     def wait(self, stop_event: threading.Event | None = None) -> None:
         """Block until the gRPC server terminates (or ``stop_event`` is set)."""
@@ -120,6 +126,8 @@ def serve(
     web_cors_origins: Sequence[str] = (),
     web_tls: tuple[str, str, str | None] | None = None,
     tensorboard_dir: Path | str | None = None,
+    ray_address: str | None = None,
+    ray_run_restarts: int = DEFAULT_MAX_RESTARTS,
 ) -> LearnerServer:
     """Start the learner on ``host:port`` with runs under ``root_dir``; ``metrics_port=None``
     disables the Prometheus endpoint (0 picks a free port). Resumes INTERRUPTED runs.
@@ -141,10 +149,17 @@ def serve(
     client CA or None) makes it HTTPS; ``web_cors_origins``: other origins whose pages may call it.
     ``tensorboard_dir``: each run's training and evaluation scalars also go to TensorBoard event
     files under ``tensorboard_dir/RUN_ID`` (the ``tensorboard`` extra; ``tensorboard --logdir``).
+    ``ray_address``: each run trains in a Ray actor on that cluster (``services.learner.ray_runs``:
+    one CPU, and a GPU with a cuda ``device``, on any node; ``root_dir`` must be storage every node
+    shares, at the same path), started again from its newest checkpoint when it dies, at most
+    ``ray_run_restarts`` times; it overrides ``run_processes``. None: runs train on this host.
     """
     import torch
 
-    if device.startswith("cuda") and not torch.cuda.is_available():
+    if ray_run_restarts < 0:
+        raise ValueError(f"ray_run_restarts: expected a value >= 0, got {ray_run_restarts}")
+    # On a cluster the runs' GPUs are the nodes', not necessarily this host's.
+    if device.startswith("cuda") and not ray_address and not torch.cuda.is_available():
         raise ValueError(f"device: {device!r} requested but CUDA is not available")
     torch.set_num_threads(1)  # process-wide: every training thread uses one intra-op thread
     configure_matmul_precision(matmul_precision)  # process-wide too: every run gets it
@@ -166,6 +181,7 @@ def serve(
         final_results_wait_s=final_results_wait_s,
         finished_telemetry_keep=finished_telemetry_keep,
         tensorboard_dir=Path(tensorboard_dir) if tensorboard_dir is not None else None,
+        ray_placement=RayPlacement.for_device(ray_address, device, ray_run_restarts) if ray_address else None,
     )
     if tensorboard_dir is not None:
         from a2pr_core.extras import require
@@ -218,6 +234,18 @@ def serve(
             if metrics_server is not None:
                 metrics_server.close()
             raise
+    ray_connected = False
+    if ray_address:
+        try:
+            ray_connected = connect_ray(ray_address)  # before resuming runs, which start actors
+        except ConnectionError:
+            handler.close()
+            if web_server is not None:
+                web_server.stop()
+            if metrics_server is not None:
+                metrics_server.close()
+            raise
+        log.info("runs train in Ray actors on the cluster at %s", ray_address)
     server.start()
     for name in ("", SERVICE_NAME):
         health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
@@ -230,7 +258,7 @@ def serve(
         log.info("learner metrics at %s", metrics_server.url)
     if web_server is not None:
         log.info("learner console and Connect API at %s", web_server.url)
-    return LearnerServer(server, handler, health_servicer, metrics_server, host, bound, web_server)
+    return LearnerServer(server, handler, health_servicer, metrics_server, host, bound, web_server, ray_connected)
 
 
 def _start_web(
