@@ -249,17 +249,22 @@ def side_verdicts(suite: Suite, profile: Profile, results: list[dict[str, Any]])
 
 
 def _partial_verdict(suite: Suite, profile: Profile, results: list[dict[str, Any]], verdict: str) -> str:
-    """A claim fails on part of the grid only if it fails on the tasks whose every planned cell
-    is in (a task's mean over one seed of three can still move); else it is not decided yet."""
+    """A claim fails on part of the grid only if it fails on the arms whose every planned cell
+    of a task is in (a mean over one seed of three can still move; an arm with no cells yet is
+    not decided, so it fails the claim only where the complete arms alone fail it, as TD3+BC's
+    half of the maze claim can); else it is not decided yet."""
     if verdict not in ("fails", "holds"):
         return verdict
     compared = suite.claim_arms
-    planned = Counter(c.task for c in suite.cells(profile) if compared is None or c.arm.label in compared)
-    have = Counter(r["task"] for r in results if compared is None or r["arm"] in compared)
-    complete = [t for t in planned if have[t] >= planned[t]]
+    planned = Counter(
+        (c.task, c.arm.label) for c in suite.cells(profile) if compared is None or c.arm.label in compared
+    )
+    have = Counter((r["task"], r["arm"]) for r in results if compared is None or r["arm"] in compared)
+    complete = {key for key in planned if have[key] >= planned[key]}
     if not complete:
         return "not decided yet"
-    decided, _ = check_claim(suite, [r for r in results if r["task"] in complete], complete)
+    tasks = sorted({task for task, _ in complete})
+    decided, _ = check_claim(suite, [r for r in results if (r["task"], r["arm"]) in complete], tasks)
     return "fails" if decided == "fails" else "not decided yet"
 
 

@@ -420,6 +420,23 @@ def test_a_partial_verdict_fails_only_on_tasks_whose_cells_are_all_in(tmp_path):
     assert verdict(recs(3)).startswith("fails (partial")
 
 
+def test_a_maze_verdict_fails_once_td3bcs_seeds_are_in_and_fail_its_half(tmp_path, monkeypatch):
+    """The maze claim needs TD3+BC in <= 30% of the episodes: with its three seeds in at 93%, no
+    A2PR cell can save it (fails, partial); with one TD3+BC seed in, its share can still move."""
+    suite, profile = get_suite("maze-behind"), PROFILES["budget"]
+    monkeypatch.setattr(report_claims, "maze_goal_shares", lambda results, task: {"td3bc": {"reward 4": 0.93}})
+
+    def verdict(td3bc_seeds: int) -> str:
+        rs = [
+            {**_returns_record("td3bc", "maze-behind", [97.0], seed=s), "steps": profile.steps}
+            for s in range(td3bc_seeds)
+        ]
+        return report_claims.suite_verdict(suite, profile, rs)[0]
+
+    assert verdict(3) == "fails (partial: 3/6 cells)"
+    assert verdict(1) == "not decided yet (partial: 1/6 cells)"
+
+
 def _locomotion_record(arm: str, task: str, seed: int, clean: float, noisy: float, abs_err: float, true_q: float):
     """A loaded locomotion result: 12 evaluations of each kind, constant values."""
     rec = _returns_record(arm, task, [clean] * 12, seed)
