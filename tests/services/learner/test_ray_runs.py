@@ -229,6 +229,35 @@ def test_stop_on_the_cluster_ends_in_a_final_checkpoint(server) -> None:
         channel.close()
 
 
+def test_a_shutdown_interrupts_a_run_on_the_cluster_and_a_new_learner_resumes_it(
+    cluster, tmp_path: Path, data_dir: Path
+) -> None:
+    from services.learner.server import serve
+
+    def learner() -> object:
+        s = serve(port=0, root_dir=tmp_path / "root", metrics_port=None, data_dir=data_dir, ray_address=cluster.address)
+        s.handler.poll_s = 0.2
+        return s
+
+    first = learner()
+    try:
+        stub = learner_pb2_grpc.LearnerStub(grpc.insecure_channel(first.address))
+        run = stub.StartTraining(learner_pb2.StartTrainingRequest(spec=_spec(600, 50)), timeout=30)
+        _wait(stub, run.run_id, lambda r: r.last_checkpoint_step >= 50 or _ended(r))
+    finally:
+        first.stop()  # the actor checkpoints at its step and ends: the run is INTERRUPTED
+    second = learner()  # resumes it, on the cluster
+    try:
+        stub = learner_pb2_grpc.LearnerStub(grpc.insecure_channel(second.address))
+        resumed = stub.GetRun(learner_pb2.GetRunRequest(run_id=run.run_id), timeout=10)
+        assert resumed.last_checkpoint_step >= 50, resumed
+        done = _wait(stub, run.run_id, _ended)
+        assert done.state == learner_pb2.RUN_STATE_COMPLETED and done.step == 600, done
+        assert second.handler.table.active[run.run_id].process.node in _worker_ids(cluster)
+    finally:
+        second.stop()
+
+
 def test_a_run_whose_node_is_lost_completes_on_another(server, cluster) -> None:
     started = time.monotonic()
     cluster.add_node(num_cpus=1)
