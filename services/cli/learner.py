@@ -185,6 +185,6 @@ def register(sub: argparse._SubParsersAction) -> None:
         "SIGINT/SIGTERM stop it gracefully.",
     )
     add_server_arguments(serve)
-    add_ray_address(serve)
+    add_ray_address(serve, without="no Ray: every run trains on this host")
     serve.set_defaults(func=cmd_serve)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])

@@ -227,13 +227,13 @@ def add_metrics_port(
     p.add_argument(flag, type=int, default=default, help=f"{whose} port (default: {default}; -1 disables; 0 picks one)")
 
 
-def add_ray_address(p: argparse.ArgumentParser) -> None:
-    """``--ray-address``: a Ray cluster to join (services.cli.main.preset_local_ray reads it too)."""
-    p.add_argument(
-        "--ray-address",
-        default=None,
-        help="Ray cluster to join (e.g. 'auto' or HOST:6379); default: start a local one bound to 127.0.0.1",
-    )
+RAY_ADDRESS_HELP = "Ray cluster to join (e.g. 'auto' or HOST:6379)"
+
+
+def add_ray_address(p: argparse.ArgumentParser, without: str = "start a local one bound to 127.0.0.1") -> None:
+    """``--ray-address``: a Ray cluster to join (services.cli.main.preset_local_ray reads it too);
+    ``without`` says what the command does when none is given."""
+    p.add_argument("--ray-address", default=None, help=f"{RAY_ADDRESS_HELP}; default: {without}")
 
 
 def add_evaluator_actors(p: argparse.ArgumentParser, flag: str = "--actors", note: str = "") -> None:

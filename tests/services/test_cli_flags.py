@@ -94,6 +94,11 @@ def test_a_shared_flag_has_one_definition(flag: str, commands: set[str]) -> None
     """services.cli.options defines it once: the same default and help wherever it appears."""
     actions = {path.removeprefix("a2pr "): a for path, a in _every_flag()[flag].items()}
     assert commands <= set(actions), set(actions)
+    if flag == "--ray-address":  # one text; each command says what it does without a cluster
+        from services.cli.options import RAY_ADDRESS_HELP
+
+        assert all(a.help.startswith(RAY_ADDRESS_HELP + "; default: ") for a in actions.values())
+        actions = {k: a for k, a in actions.items() if k in commands}
     assert len({(a.dest, repr(a.default), a.help) for a in actions.values()}) == 1, flag
 
 
