@@ -278,9 +278,17 @@ def test_compose_commands_run_a_learner_a_ray_cluster_and_the_evaluator(stack: S
     )
 
     # The evaluator ran its actor on the worker: the head has no CPU, the cluster has the worker's one.
-    status = subprocess.run(
-        stack.healthcheck("ray-head"), env=stack.env("ray-head"), capture_output=True, text=True, timeout=60
-    )
+    # A worker the stack restarted (keep_up) takes a few seconds to register again: wait for it.
+    deadline = time.monotonic() + 90
+    while True:
+        status = subprocess.run(
+            stack.healthcheck("ray-head"), env=stack.env("ray-head"), capture_output=True, text=True, timeout=60
+        )
+        both = len(re.findall(r"^\s*1 node_", status.stdout, re.M)) == 2
+        if (status.returncode == 0 and both and re.search(r"/1\.0 CPU", status.stdout)) or time.monotonic() > deadline:
+            break
+        stack.keep_up("ray-worker")
+        time.sleep(2.0)
     assert status.returncode == 0 and re.search(r"/1\.0 CPU", status.stdout), status.stdout
     assert len(re.findall(r"^\s*1 node_", status.stdout, re.M)) == 2, status.stdout
 

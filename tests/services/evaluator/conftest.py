@@ -50,9 +50,11 @@ def checkpoint() -> bytes:
     return make_checkpoint()
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def ray_cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
-    """A local Ray (2 CPUs, no dashboard, loopback, its own temp dir) for the whole session."""
+    """A local Ray (2 CPUs, no dashboard, loopback, its own temp dir) shared by the evaluator's
+    tests, shut down after them: tests elsewhere start clusters of their own (a learner that
+    joins a multi-node cluster cannot while this process holds a connection to this one)."""
     import ray
 
     from services.evaluator.pool import init_ray

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 
 import ray
 
@@ -53,17 +52,37 @@ def test_all_three_kinds_per_checkpoint_identical_to_one_worker(pool: EvaluatorP
     )
 
 
+def kill_with_its_first_item(pool: EvaluatorPool, index: int, killed: threading.Event) -> None:
+    """Kill the actor of slot ``index`` right after the pool hands it its first item, so the kill
+    lands with work in flight however fast the machine runs the evaluation (a timer once fired
+    after a fast evaluation had ended, and killed the actor in the next test)."""
+    victim = pool._actors[index]
+
+    class Handle:
+        def __getattr__(self, name: str) -> object:
+            return getattr(victim, name)
+
+        @property
+        def run_ref(self) -> object:
+            class Remote:
+                def remote(self, *args: object, **kwargs: object) -> object:
+                    obj = victim.run_ref.remote(*args, **kwargs)
+                    if not killed.is_set():
+                        ray.kill(victim)
+                        killed.set()
+                    return obj
+
+            return Remote()
+
+    pool._actors[index] = Handle()
+
+
 def test_killed_actor_is_replaced_and_the_result_is_complete(pool: EvaluatorPool, checkpoint: bytes) -> None:
     victim = pool.actors[0]
     ray.get(victim.describe.remote())
     killed = threading.Event()
 
-    def kill_soon() -> None:
-        time.sleep(0.4)  # the evaluation below takes several seconds: this lands mid-way
-        ray.kill(victim)
-        killed.set()
-
-    threading.Thread(target=kill_soon, daemon=True).start()
+    kill_with_its_first_item(pool, 0, killed)
     plan = EvalPlan(episodes=60, mc_states=30, noise_sigmas=(0.5,), seed=1)
     out = pool.evaluate("run-kill", checkpoint, plan, step=200, items_per_kind=6)
     assert killed.is_set()
@@ -121,12 +140,8 @@ def test_work_goes_to_the_live_actor_while_the_replacement_cannot_be_scheduled(
         pool.wait_ready(timeout=180)
         pool.starve, pool.replacement_memory = True, 2 * unit  # 1.5 units free once one actor dies
         victim = pool.actors[0]
-
-        def kill_soon() -> None:
-            time.sleep(0.3)  # the evaluation below takes seconds: this lands mid-way
-            ray.kill(victim)
-
-        threading.Thread(target=kill_soon, daemon=True).start()
+        killed = threading.Event()
+        kill_with_its_first_item(pool, 0, killed)
         plan = EvalPlan(episodes=200, mc_states=60, seed=1)  # 1-2 s on two idle cores
         result: list[object] = []
         # In a thread: before the fix the retried item waited on the pending actor forever.
@@ -137,6 +152,7 @@ def test_work_goes_to_the_live_actor_while_the_replacement_cannot_be_scheduled(
         runner.start()
         runner.join(timeout=240)
         assert result, "the evaluation stalled on the replacement that Ray could not schedule"
+        assert killed.is_set()
         out = result[0]
         assert isinstance(out, CheckpointEvaluation)
         assert out.errors >= 1 and out.actors_replaced == 1 and out.retries >= 1 and not out.failed

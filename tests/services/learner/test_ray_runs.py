@@ -33,6 +33,8 @@ def cluster() -> Iterator[object]:
     """A head (no CPU) and one worker node (one CPU); a test may add nodes, and remove them."""
     from ray.cluster_utils import Cluster
 
+    # A learner joins the cluster it is given only if this process is connected to no other.
+    assert not ray.is_initialized(), "an earlier test left this process connected to a Ray cluster"
     temp = tempfile.mkdtemp(prefix="a2pr-ray-")  # short: AF_UNIX paths stay under 108 bytes
     c = Cluster(
         initialize_head=True,
