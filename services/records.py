@@ -157,7 +157,9 @@ class EvalResult:
         return cls(**kwargs)
 
 
-_RESULT_FIELDS = (
+#: The headline figures of an evaluation result: ``EvalResult``'s optional float fields (None:
+#: not a figure of that kind), the proto's optional doubles of the same names.
+RESULT_FIGURES = (
     "mean_return",
     "std_return",
     "normalized_score",
@@ -179,7 +181,7 @@ def eval_result_from_report(report: Any, evaluator: str = "", duration_seconds: 
         count = states
     elif states is not None:
         metrics["states"] = states
-    fields = {name: float(metrics.pop(name)) for name in _RESULT_FIELDS if name in metrics}
+    fields = {name: float(metrics.pop(name)) for name in RESULT_FIGURES if name in metrics}
     extra = {k: float(v) for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
     return EvalResult(
         step=int(report.step),

@@ -15,6 +15,7 @@ from google.protobuf import struct_pb2, timestamp_pb2
 
 from a2pr.v1 import learner_pb2, telemetry_pb2
 from services.records import (
+    RESULT_FIGURES,
     CheckpointChunk,
     CheckpointInfo,
     EvalKind,
@@ -209,16 +210,6 @@ def checkpoint_info_from_proto(msg: telemetry_pb2.CheckpointInfo) -> CheckpointI
     )
 
 
-_OPTIONAL_RESULT_FLOATS = (
-    "mean_return",
-    "std_return",
-    "normalized_score",
-    "q_estimate_mean",
-    "mc_true_mean",
-    "value_error_mean",
-)
-
-
 def eval_result_to_proto(r: EvalResult) -> telemetry_pb2.EvalResult:
     msg = telemetry_pb2.EvalResult(
         step=r.step,
@@ -229,7 +220,7 @@ def eval_result_to_proto(r: EvalResult) -> telemetry_pb2.EvalResult:
         evaluator=r.evaluator,
         duration_seconds=r.duration_seconds,
     )
-    for name in _OPTIONAL_RESULT_FLOATS:
+    for name in RESULT_FIGURES:
         value = getattr(r, name)
         if value is not None:
             setattr(msg, name, value)
@@ -239,7 +230,7 @@ def eval_result_to_proto(r: EvalResult) -> telemetry_pb2.EvalResult:
 
 
 def eval_result_from_proto(msg: telemetry_pb2.EvalResult, field: str = "result") -> EvalResult:
-    optional = {name: (getattr(msg, name) if msg.HasField(name) else None) for name in _OPTIONAL_RESULT_FLOATS}
+    optional = {name: (getattr(msg, name) if msg.HasField(name) else None) for name in RESULT_FIGURES}
     return EvalResult(
         step=msg.step,
         kind=eval_kind_from_proto(msg.kind, f"{field}.kind"),

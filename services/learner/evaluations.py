@@ -16,7 +16,7 @@ from services.learner.errors import InvalidArgument, check_int, page_bounds, sho
 from services.learner.run_table import RunTable
 from services.learner.specs import MAX_STEPS
 from services.learner.telemetry_fanout import TelemetryFanout
-from services.records import EvalKind, EvalResult, RunEvent
+from services.records import RESULT_FIGURES, EvalKind, EvalResult, RunEvent
 from services.telemetry.prometheus_sink import PrometheusSink
 
 MAX_RESULTS_PER_REPORT = 1000
@@ -30,14 +30,6 @@ _KIND_FIELDS: dict[EvalKind, tuple[str, ...]] = {
     EvalKind.NOISY: ("mean_return", "std_return", "normalized_score"),
     EvalKind.VALUE: ("q_estimate_mean", "mc_true_mean", "value_error_mean"),
 }
-_RESULT_FIGURES = (
-    "mean_return",
-    "std_return",
-    "normalized_score",
-    "q_estimate_mean",
-    "mc_true_mean",
-    "value_error_mean",
-)
 
 
 class EvaluationRecords:
@@ -144,7 +136,7 @@ def check_result(field: str, r: EvalResult, last_checkpoint_step: int) -> None:
             f"{field}.noise_sigma", f"applies to EVAL_KIND_NOISY only; {kind_name} needs 0, got {r.noise_sigma!r}"
         )
     allowed = _KIND_FIELDS[r.kind]
-    for name in _RESULT_FIGURES:
+    for name in RESULT_FIGURES:
         value = getattr(r, name)
         if value is None:
             continue
