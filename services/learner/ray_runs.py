@@ -61,6 +61,10 @@ DEFAULT_MAX_RESTARTS = 3
 MAX_PENDING_MESSAGES = 1000
 #: How long a stop waits for an actor Ray has not placed yet before giving it up.
 STOP_GRACE_S = 10.0
+#: While Ray has not placed a run's actor (no node has its CPUs or GPUs free), the learner says
+#: so this often, with what the actor asks for and what the cluster has free; the run stays
+#: PENDING and waits, as runs queue for a cluster's GPUs.
+PLACEMENT_NOTE_S = 60.0
 STORAGE_MARKER = ".a2pr-storage-{token}"
 
 Message = tuple[Any, ...]
@@ -346,7 +350,11 @@ class RayRun:
         import ray
         from ray.exceptions import ActorUnavailableError, RayActorError
 
+        waiting_since = noted = time.monotonic()
         while True:
+            if not placed and time.monotonic() - noted >= PLACEMENT_NOTE_S:
+                noted = time.monotonic()
+                self._note_unplaced(noted - waiting_since)
             if should_stop():
                 if not self._stop_sent:
                     self._actor.stop.remote(bool(evaluate_on_stop()))  # runs after start: calls keep their order
@@ -367,6 +375,25 @@ class RayRun:
                 return []
             except RayActorError as exc:
                 raise _ActorDied(_first_line(exc)) from None
+
+    def _note_unplaced(self, waited_s: float) -> None:
+        import ray
+
+        p = self.placement
+        free: dict[str, Any]
+        try:
+            free = {k: v for k, v in ray.available_resources().items() if k in ("CPU", "GPU")}
+        except Exception as exc:  # the GCS is busy or gone: the note goes out without it
+            free = {"unknown": str(exc)}
+        log.warning(
+            "run %s: Ray has not placed its actor after %.0f s; it asks for %g CPU and %g GPU, the cluster has "
+            "%s free; the run stays PENDING until a node has them",
+            self.run_id,
+            waited_s,
+            p.num_cpus,
+            p.num_gpus,
+            free or "none",
+        )
 
     def _check_storage(self, token: str, node: str, error: str) -> None:
         """The learner must read the marker the actor wrote in the run's directory."""

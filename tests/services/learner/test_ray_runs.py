@@ -299,6 +299,47 @@ def test_a_run_whose_node_is_lost_completes_on_another(server, cluster) -> None:
     print(f"run across a lost node (killed after its checkpoint at {killed_at}): {time.monotonic() - started:.1f} s")
 
 
+def test_a_run_no_node_can_place_stays_pending_says_why_and_stops(
+    cluster, tmp_path: Path, data_dir: Path, monkeypatch, caplog
+) -> None:
+    """Its actor asks for more CPUs than any node has: the run waits PENDING, the learner says
+    what it asks for and what is free, and a stop ends the run without an actor."""
+    from services.learner import ray_runs
+    from services.learner.server import serve
+
+    monkeypatch.setattr(ray_runs, "PLACEMENT_NOTE_S", 0.5)
+    monkeypatch.setattr(ray_runs, "STOP_GRACE_S", 1.0)
+    # Every node of the cluster has 1 CPU at most: an actor that asks for 8 has nowhere to go.
+    monkeypatch.setattr(
+        ray_runs.RayPlacement,
+        "for_device",
+        classmethod(lambda cls, address, device, max_restarts=3: cls(address, num_cpus=8.0, max_restarts=max_restarts)),
+    )
+    s = serve(
+        port=0,
+        root_dir=tmp_path / "root",
+        metrics_port=None,
+        data_dir=data_dir,
+        ray_address=cluster.address,
+    )
+    s.handler.poll_s = 0.2
+    try:
+        stub = learner_pb2_grpc.LearnerStub(grpc.insecure_channel(s.address))
+        with caplog.at_level("WARNING", logger="services.learner.ray_runs"):
+            run = stub.StartTraining(learner_pb2.StartTrainingRequest(spec=_spec(200, 50)), timeout=30)
+            deadline = time.monotonic() + 30
+            while "has not placed its actor" not in caplog.text and time.monotonic() < deadline:
+                time.sleep(0.2)
+        assert "asks for 8 CPU and 0 GPU" in caplog.text and "the run stays PENDING" in caplog.text, caplog.text
+        shown = stub.GetRun(learner_pb2.GetRunRequest(run_id=run.run_id), timeout=10)
+        assert shown.state == learner_pb2.RUN_STATE_PENDING, shown
+        stub.StopTraining(learner_pb2.StopTrainingRequest(run_id=run.run_id), timeout=10)
+        ended = _wait(stub, run.run_id, _ended)
+        assert ended.state == learner_pb2.RUN_STATE_STOPPED and ended.step == 0, ended
+    finally:
+        s.stop()
+
+
 # ------------------------------------------------------------ without a cluster: the parts
 
 
