@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import shutil
 import tempfile
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -24,6 +23,7 @@ import grpc
 import pytest
 
 from a2pr.v1 import learner_pb2, learner_pb2_grpc, telemetry_pb2
+from tests.services.learner.test_stop_and_watch import _Background
 
 ray = pytest.importorskip("ray")
 
@@ -89,27 +89,6 @@ def _spec(steps: int, checkpoint_every: int, **fields: object) -> telemetry_pb2.
     )
     spec.overrides.update({"batch_size": 32})
     return spec
-
-
-class _Background:
-    """A server stream read to its end on a thread."""
-
-    def __init__(self, call: object) -> None:
-        self.items: list = []
-        self.error: BaseException | None = None
-        self.thread = threading.Thread(target=self._read, args=(call,), daemon=True)
-        self.thread.start()
-
-    def _read(self, call: object) -> None:
-        try:
-            for item in call:  # type: ignore[attr-defined]  # a gRPC response iterator
-                self.items.append(item)
-        except BaseException as exc:
-            self.error = exc
-
-    def join(self, timeout: float) -> bool:
-        self.thread.join(timeout)
-        return not self.thread.is_alive()
 
 
 def _wait(stub, run_id: str, predicate, timeout: float = 60.0) -> learner_pb2.Run:
